@@ -1,0 +1,93 @@
+"""The `fesexo` command line: one Typer app with a sub-command per job."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from fesexo import __version__
+from fesexo.cli import protocol as protocol_cli
+from fesexo.cli.ui import not_available, options
+
+app = typer.Typer(
+    name="fesexo",
+    help="Hybrid FES + exoskeleton elbow experiments: calibrate a subject, run the trials, report.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"fesexo {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show full tracebacks on errors.")] = False,
+) -> None:
+    options.debug = debug
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def calibrate() -> None:
+    """Calibrate a subject: gravity model, recruitment curves, max-torque map (not available yet)."""
+    not_available("calibrate", 4, "the calibration wizard")
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def run() -> None:
+    """Run the randomized trials of a calibrated subject (not available yet)."""
+    not_available("run", 5, "the trial runner with its four controllers")
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def report() -> None:
+    """Summarize sessions: squared torque, RMS error, statistics, figures (not available yet)."""
+    not_available("report", 6, "the report")
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def study() -> None:
+    """Run a whole virtual study on the simulated rig, then report (not available yet)."""
+    not_available("study", 6, "the unattended virtual study")
+
+
+rig_app = typer.Typer(
+    help="Check or serve the rig the protocol names (not available yet).", no_args_is_help=True
+)
+session_app = typer.Typer(help="Inspect session files (not available yet).", no_args_is_help=True)
+
+
+@rig_app.command("check", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def rig_check() -> None:
+    """Connect, hold, stimulate briefly, release (not available yet)."""
+    not_available("rig check", 3, "the rig check over the real device protocols")
+
+
+@rig_app.command("serve", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def rig_serve() -> None:
+    """Keep a simulated rig running for external tools (not available yet)."""
+    not_available("rig serve", 3, "the simulated rig server")
+
+
+@session_app.command("show", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def session_show() -> None:
+    """Summarize a subject's session file (not available yet)."""
+    not_available("session show", 4, "the session summary")
+
+
+app.add_typer(rig_app, name="rig")
+app.add_typer(session_app, name="session")
+app.add_typer(protocol_cli.app, name="protocol")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()

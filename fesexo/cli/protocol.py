@@ -1,0 +1,113 @@
+"""`fesexo protocol check|show`: validate a study protocol, print the default one."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from fesexo.cli.ui import console, guarded
+from fesexo.protocol import Protocol, default_protocol_path, load_protocol
+from fesexo.trial.trajectory import load_trajectory
+
+app = typer.Typer(
+    help="Validate and print study protocols (TOML files under protocols/).", no_args_is_help=True
+)
+
+
+def _deg(values: tuple[float, ...]) -> str:
+    return ", ".join(f"{math.degrees(v):.1f}" for v in values)
+
+
+def summary_table(p: Protocol) -> Table:
+    """A readable summary of a validated protocol, in the units an operator thinks in."""
+    c, cal, s, rig = p.control, p.calibration, p.safety, p.rig
+    trajectory = load_trajectory(p.trajectory, p.safety)
+    lo, hi = trajectory.task_range_rad()
+    t = Table(title=f"{p.name} — {p.path}", show_header=True, header_style="bold")
+    t.add_column("section")
+    t.add_column("settings")
+    t.add_row("study", p.description)
+    t.add_row(
+        "gravity",
+        f"{len(cal.gravity.angles_rad)} holds at {_deg(cal.gravity.angles_rad)}°; "
+        f"settle {cal.gravity.settle_s:g} s, hold {cal.gravity.hold_s:g} s; "
+        f"reject R² < {cal.gravity.r2_min:g}",
+    )
+    r = cal.recruitment
+    t.add_row(
+        "recruitment",
+        f"{', '.join(r.muscles)} at {math.degrees(r.hold_angle_rad):.0f}°; "
+        f"{r.impulse_count} impulses of {r.impulse_s * 1e3:.0f} ms, {r.ramp_count} ramps "
+        f"{r.ramp_up_s:g} s up / {r.ramp_down_s:g} s down; low-pass {r.lowpass_cutoff_hz:g} Hz "
+        f"order {r.lowpass_order}; pw search from {r.pw_search_start_s * 1e6:g} µs in "
+        f"{r.pw_search_step_s * 1e6:g} µs steps",
+    )
+    m = cal.torque_map
+    t.add_row(
+        "torque map",
+        f"{len(m.angles_rad)} angles {_deg(m.angles_rad)}° × {m.passes} passes; "
+        f"ramp {m.ramp_s:g} s, hold {m.hold_s:g} s",
+    )
+    t.add_row(
+        "schedule",
+        f"{p.schedule.trial_count} trials: {p.schedule.repetitions} × "
+        f"{', '.join(p.schedule.conditions)}; rest {p.schedule.rest_s:g} s after trial "
+        f"{p.schedule.rest_after_trial}",
+    )
+    t.add_row("pd / pd-fes", f"Kp {c.pd.kp:g} N·m/rad, Kd {c.pd.kd:g} N·m·s/rad; Kp,fes {c.kp_fes:g} N·m/rad")
+    mpc = c.mpc
+    t.add_row(
+        "mpc",
+        f"{mpc.solver}, N = {mpc.horizon}, Ts = {mpc.sample_time_s * 1e3:g} ms, "
+        f"λ = {mpc.forgetting_factor:g}, Q = diag({mpc.q_theta:g}, {mpc.q_theta_dot:g}), "
+        f"P = {mpc.p_integral:g}, "
+        f"R_m = ({mpc.r_m_exo:g}, {mpc.r_m_fes:g}), R_Δ = ({mpc.r_du_exo:g}, {mpc.r_du_fes:g}), "
+        f"|τ_exo| ≤ {mpc.tau_exo_max_nm:g} N·m",
+    )
+    t.add_row(
+        "loop",
+        f"{c.loop_rate_hz:g} Hz exo loop, FES every {c.fes_update_period_s * 1e3:g} ms, "
+        f"stimulation {p.stimulation.frequency_hz:g} Hz ({p.stimulation.pulse_mode})",
+    )
+    t.add_row(
+        "trajectory",
+        f"{p.trajectory.file.name}: {trajectory.task_s:g} s task + {trajectory.lead_in_s:g} s "
+        f"lead-in, {math.degrees(lo):.1f}°…{math.degrees(hi):.1f}° ({p.trajectory.mapping})",
+    )
+    t.add_row(
+        "safety",
+        f"|τ_exo| ≤ {s.exo_torque_max_nm:g} N·m; joint {math.degrees(s.joint_min_rad):.1f}°…"
+        f"{math.degrees(s.joint_max_rad):.1f}° (soft {math.degrees(s.soft_min_rad):.1f}°…"
+        f"{math.degrees(s.soft_max_rad):.1f}°); |θ̇| ≤ {math.degrees(s.velocity_max_rad_s):.0f}°/s; "
+        f"pw ≤ {s.pulse_width_max_s * 1e6:g} µs, slew ≤ {s.pw_slew_max_s * 1e6:g} µs/update; "
+        f"current ≤ {s.current_max_a * 1e3:g} mA",
+    )
+    st = rig.stimulator
+    t.add_row(
+        "rig",
+        f"{rig.kind}: exo {rig.exo.motor_model} id {rig.exo.motor_id} on "
+        f"{rig.exo.interface}:{rig.exo.channel} @ {rig.exo.bitrate} bit/s; stimulator {st.kind} on "
+        f"{st.port} @ {st.baudrate} baud; channels "
+        + ", ".join(f"{k} {v} ({st.current_a[k] * 1e3:g} mA)" for k, v in st.channels.items()),
+    )
+    return t
+
+
+@app.command("check")
+@guarded
+def check(file: Annotated[Path, typer.Argument(help="Protocol TOML file to validate.")]) -> None:
+    """Validate a protocol file (and its trajectory) and print a readable summary."""
+    protocol = load_protocol(file)
+    console.print(summary_table(protocol))
+    console.print(f"[green]ok[/]: {file} is a valid fesexo protocol (sha256 {protocol.sha256[:12]})")
+
+
+@app.command("show")
+@guarded
+def show() -> None:
+    """Print the default study protocol (redirect it to a file to start your own)."""
+    typer.echo(default_protocol_path().read_text(encoding="utf-8"), nl=False)

@@ -1,0 +1,136 @@
+"""The lumped arm + exoskeleton elbow model (METHOD.md section 2), written once.
+
+    J θ̈ = τ_exo + τ_fes − F_k tanh(k θ̇) − F_c θ̇ − M sin(θ − θ_rest) [+ τ_stops(θ, θ̇)]
+
+The same expression serves the simulator (numeric RK4 on floats), vectorized numpy code, and the
+controllers (CasADi symbols, linearization). Only the math namespace passed in differs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+FRICTION_TANH_GAIN = 10.0  # s/rad: sharpness of the smooth Coulomb friction term
+
+MATH = SimpleNamespace(sin=math.sin, tanh=math.tanh, fmax=max, fmin=min)
+NUMPY = SimpleNamespace(sin=np.sin, tanh=np.tanh, fmax=np.maximum, fmin=np.minimum)
+CASADI = SimpleNamespace(sin=ca.sin, tanh=ca.tanh, fmax=ca.fmax, fmin=ca.fmin)
+
+
+@dataclass(frozen=True)
+class JointStops:
+    """Mechanical end stops: a stiff spring-damper that acts only beyond the hard joint limits."""
+
+    theta_min_rad: float
+    theta_max_rad: float
+    stiffness_nm_per_rad: float = 500.0
+    damping_nms: float = 5.0
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Parameters of the elbow plant; the simulator holds the true ones, controllers estimates."""
+
+    inertia_kgm2: float
+    gravity_gain_nm: float  # M = m g l
+    theta_rest_rad: float
+    friction_kinetic_nm: float
+    friction_viscous_nms: float
+    stops: JointStops | None = None
+
+
+def arm_inertia_kgm2(arm_mass_kg: float, circumference_m: float, length_m: float) -> float:
+    """Inertia of a solid cylinder (the forearm) about the elbow: m (r²/4 + L²/3), r = C / 2π."""
+    radius = circumference_m / (2.0 * math.pi)
+    return arm_mass_kg * (radius**2 / 4.0 + length_m**2 / 3.0)
+
+
+def gravity_torque(theta: Any, p: PlantParams, xp: SimpleNamespace = MATH) -> Any:
+    """Torque gravity exerts on the forearm, pulling it toward θ_rest: −M sin(θ − θ_rest)."""
+    return -p.gravity_gain_nm * xp.sin(theta - p.theta_rest_rad)
+
+
+def stop_torque(theta: Any, theta_dot: Any, stops: JointStops, xp: SimpleNamespace = MATH) -> Any:
+    """Restoring torque of the end stops; zero inside the hard limits."""
+    over = xp.fmax(theta - stops.theta_max_rad, 0.0)
+    under = xp.fmin(theta - stops.theta_min_rad, 0.0)
+    spring = -stops.stiffness_nm_per_rad * (over + under)
+    # damping only while penetrating a stop
+    engaged = xp.fmin(1.0, (over - under) * 1e4)
+    return spring - stops.damping_nms * theta_dot * engaged
+
+
+def acceleration(
+    theta: Any,
+    theta_dot: Any,
+    tau_exo: Any,
+    tau_fes: Any,
+    p: PlantParams,
+    xp: SimpleNamespace = MATH,
+) -> Any:
+    """θ̈ of the elbow for the given state and input torques (any math namespace)."""
+    torque = (
+        tau_exo
+        + tau_fes
+        - p.friction_kinetic_nm * xp.tanh(FRICTION_TANH_GAIN * theta_dot)
+        - p.friction_viscous_nms * theta_dot
+        + gravity_torque(theta, p, xp)
+    )
+    if p.stops is not None:
+        torque = torque + stop_torque(theta, theta_dot, p.stops, xp)
+    return torque / p.inertia_kgm2
+
+
+def rk4_step(
+    theta: float, theta_dot: float, tau_exo: float, tau_fes: float, p: PlantParams, dt_s: float
+) -> tuple[float, float]:
+    """Advance the state by one step of classical Runge-Kutta with the torques held constant."""
+    a1 = acceleration(theta, theta_dot, tau_exo, tau_fes, p)
+    v2 = theta_dot + 0.5 * dt_s * a1
+    a2 = acceleration(theta + 0.5 * dt_s * theta_dot, v2, tau_exo, tau_fes, p)
+    v3 = theta_dot + 0.5 * dt_s * a2
+    a3 = acceleration(theta + 0.5 * dt_s * v2, v3, tau_exo, tau_fes, p)
+    v4 = theta_dot + dt_s * a3
+    a4 = acceleration(theta + dt_s * v3, v4, tau_exo, tau_fes, p)
+    theta_next = theta + dt_s / 6.0 * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4)
+    theta_dot_next = theta_dot + dt_s / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return theta_next, theta_dot_next
+
+
+def state_derivative(x: np.ndarray, u: np.ndarray, p: PlantParams) -> np.ndarray:
+    """ẋ = f(x, u) with x = [θ, θ̇], u = [τ_exo, τ_fes] (numpy, vectorized over trailing axes)."""
+    return np.array([x[1], acceleration(x[0], x[1], u[0], u[1], p, NUMPY)])
+
+
+def casadi_dynamics(p: PlantParams) -> ca.Function:
+    """CasADi function f(x, u) -> ẋ of the same model, for controllers and code generation."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 2)
+    xdot = ca.vertcat(x[1], acceleration(x[0], x[1], u[0], u[1], p, CASADI))
+    return ca.Function("elbow_dynamics", [x, u], [xdot], ["x", "u"], ["xdot"])
+
+
+def casadi_linearization(p: PlantParams) -> ca.Function:
+    """CasADi function (x, u) -> (A, B) with A = ∂ẋ/∂x and B = ∂ẋ/∂u at any state and input."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 2)
+    xdot = casadi_dynamics(p)(x, u)
+    return ca.Function(
+        "elbow_linearization",
+        [x, u],
+        [ca.jacobian(xdot, x), ca.jacobian(xdot, u)],
+        ["x", "u"],
+        ["A", "B"],
+    )
+
+
+def linearize(p: PlantParams, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Numeric A, B of the model about (x, u)."""
+    a, b = casadi_linearization(p)(x, u)
+    return np.asarray(a, dtype=float), np.asarray(b, dtype=float)

@@ -1,0 +1,48 @@
+"""The one exception tree of fesexo; the CLI maps each class to an exit code and a hint."""
+
+from __future__ import annotations
+
+
+class FesexoError(Exception):
+    """Root of every error fesexo raises on purpose.
+
+    ``hint`` says what the operator should do about it; the CLI prints it beside the message.
+    """
+
+    exit_code = 1
+
+    def __init__(self, message: str, hint: str = "") -> None:
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class ConfigError(FesexoError):
+    """Bad protocol file, trajectory file or command argument: nothing was written."""
+
+    exit_code = 2
+
+
+class DeviceError(FesexoError):
+    """A device misbehaved or could not be reached."""
+
+    exit_code = 4
+
+
+class ProtocolError(DeviceError):
+    """Bytes from a device (or for one) that do not form a valid message of its wire protocol."""
+
+
+class SafetyStop(FesexoError):
+    """The safety supervisor put the rig into the safe state."""
+
+    exit_code = 3
+
+
+class SessionError(FesexoError):
+    """A session file is missing, corrupt, foreign or of an unsupported version."""
+
+    exit_code = 2

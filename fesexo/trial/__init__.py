@@ -1,0 +1,1 @@
+"""fesexo.trial"""
