@@ -34,7 +34,9 @@ def test_wheel_install_runs_help_and_finds_default_protocol(tmp_path: Path) -> N
     Path(purelib, "borrowed_deps.pth").write_text("\n".join(deps) + "\n")
     wheel = next(wheels.glob("fesexo-*.whl"))
     subprocess.run(
-        [str(python), "-m", "pip", "install", "--quiet", "--no-deps", str(wheel)], check=True, cwd=tmp_path
+        [str(python), "-m", "pip", "install", "--quiet", "--no-deps", "--ignore-installed", str(wheel)],
+        check=True,
+        cwd=tmp_path,
     )
     fesexo = env_dir / "bin" / "fesexo"
     # run from an empty folder so nothing is found through the source checkout
