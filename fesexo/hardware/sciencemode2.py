@@ -16,7 +16,6 @@ from fesexo.errors import ProtocolError
 START, STOP, STUFF, STUFF_KEY = 0xF0, 0x0F, 0x81, 0x55
 _STUFFED = frozenset({START, STOP, STUFF})
 _STUFFED_VARIANT = frozenset({START, STOP, STUFF, 0x55, 0x0A})
-MAX_FRAME = 128  # longer than any valid frame: a stream without a stop byte is garbage
 
 
 class Command(enum.IntEnum):
@@ -260,14 +259,15 @@ def _message(command: Command, data: bytes) -> Message:
             raise ProtocolError(f"low-frequency factor {data[0]} is not 0–7")
         return InitChannelListMode(
             low_frequency_factor=data[0], active_mask=data[1], low_frequency_mask=data[2],
-            inter_pulse_interval_ms=1.5 + 0.5 * data[3], main_interval_ms=1.0 + 0.5 * ((data[4] << 8) | data[5]),
+            inter_pulse_interval_ms=1.5 + 0.5 * data[3],
+            main_interval_ms=1.0 + 0.5 * ((data[4] << 8) | data[5]),
             mode=data[6],
         )  # fmt: skip
     if command == Command.START_CHANNEL_LIST_MODE:
         if len(data) % 4:
             raise ProtocolError(f"StartChannelListMode data is {len(data)} bytes, not 4 per channel")
         return StartChannelListMode(tuple(
-            ChannelPulse(mode=data[i], pulse_width_us=(data[i + 1] << 8) | data[i + 2], current_ma=data[i + 3])
+            ChannelPulse(data[i], (data[i + 1] << 8) | data[i + 2], data[i + 3])
             for i in range(0, len(data), 4)
         ))  # fmt: skip
     if command == Command.STOP_CHANNEL_LIST_MODE:
@@ -315,34 +315,39 @@ def decode(frame: bytes) -> tuple[int, Message]:
 
 
 class FrameReader:
-    """Splits a serial byte stream into frames: F0 … 0F, skipping garbage between them."""
+    """Splits a serial byte stream into frames, skipping garbage between them.
+
+    The frame's length byte, not a search for 0F, says where a frame ends: the always-escaped
+    CRC and length bytes may themselves look like F0 or 0F.
+    """
 
     def __init__(self) -> None:
         self._buf = bytearray()
         self.discarded = 0
 
+    def _drop(self, n: int) -> None:
+        self.discarded += n
+        del self._buf[:n]
+
     def feed(self, data: bytes) -> list[bytes]:
         self._buf += data
-        frames = []
+        frames: list[bytes] = []
         while True:
             start = self._buf.find(START)
             if start < 0:
-                self.discarded += len(self._buf)
-                self._buf.clear()
+                self._drop(len(self._buf))
                 return frames
-            if start:
-                self.discarded += start
-                del self._buf[:start]
-            stop = self._buf.find(STOP, 1)
-            nxt = self._buf.find(START, 1)
-            if 0 < nxt < stop or (stop < 0 and nxt > 0):
-                self.discarded += nxt  # a new frame began before this one ended
-                del self._buf[:nxt]
+            self._drop(start)
+            if len(self._buf) < 5:
+                return frames
+            if self._buf[1] != STUFF or self._buf[3] != STUFF:
+                self._drop(1)
                 continue
-            if stop < 0:
-                if len(self._buf) > MAX_FRAME:
-                    self.discarded += len(self._buf)
-                    self._buf.clear()
+            end = 5 + (self._buf[4] ^ STUFF_KEY) + 1
+            if len(self._buf) < end:
                 return frames
-            frames.append(bytes(self._buf[: stop + 1]))
-            del self._buf[: stop + 1]
+            if self._buf[end - 1] != STOP:
+                self._drop(1)
+                continue
+            frames.append(bytes(self._buf[:end]))
+            del self._buf[:end]

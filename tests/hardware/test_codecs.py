@@ -1,4 +1,4 @@
-"""Codecs: byte-exact test vectors, round trips of every message type, garbage only ever raises ProtocolError."""
+"""Codecs: byte-exact test vectors, round trips of every message, garbage raises only ProtocolError."""
 
 from __future__ import annotations
 
@@ -172,9 +172,11 @@ sm_messages = st.one_of(
     st.builds(sm.Init, byte),
     st.just(sm.Watchdog()),
     st.builds(sm.InitChannelListMode, st.integers(0, 7), byte, byte,
-              st.integers(0, 255).map(lambda c: 1.5 + 0.5 * c), st.integers(0, 0xFFFF).map(lambda c: 1.0 + 0.5 * c),
+              st.integers(0, 255).map(lambda c: 1.5 + 0.5 * c),
+              st.integers(0, 0xFFFF).map(lambda c: 1.0 + 0.5 * c),
               byte),
-    st.builds(sm.StartChannelListMode, st.lists(st.builds(sm.ChannelPulse, byte, st.integers(0, 0xFFFF), byte),
+    st.builds(sm.StartChannelListMode,
+              st.lists(st.builds(sm.ChannelPulse, byte, st.integers(0, 0xFFFF), byte),
                                                 max_size=8).map(tuple)),
     st.just(sm.StopChannelListMode()),
     st.builds(sm.SinglePulse, byte, st.integers(0, 0xFFFF), byte),
