@@ -43,8 +43,6 @@ def test_python_dash_m_fesexo_runs_the_cli() -> None:
         ["run", "--subject", "S01"],
         ["report"],
         ["study", "--subjects", "3"],
-        ["rig", "check"],
-        ["rig", "serve"],
         ["session", "show", "S01"],
     ],
 )

@@ -8,6 +8,7 @@ import typer
 
 from fesexo import __version__
 from fesexo.cli import protocol as protocol_cli
+from fesexo.cli import rig as rig_cli
 from fesexo.cli.ui import not_available, options
 
 app = typer.Typer(
@@ -59,22 +60,7 @@ def study() -> None:
     not_available("study", 6, "the unattended virtual study")
 
 
-rig_app = typer.Typer(
-    help="Check or serve the rig the protocol names (not available yet).", no_args_is_help=True
-)
 session_app = typer.Typer(help="Inspect session files (not available yet).", no_args_is_help=True)
-
-
-@rig_app.command("check", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def rig_check() -> None:
-    """Connect, hold, stimulate briefly, release (not available yet)."""
-    not_available("rig check", 3, "the rig check over the real device protocols")
-
-
-@rig_app.command("serve", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def rig_serve() -> None:
-    """Keep a simulated rig running for external tools (not available yet)."""
-    not_available("rig serve", 3, "the simulated rig server")
 
 
 @session_app.command("show", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
@@ -83,7 +69,7 @@ def session_show() -> None:
     not_available("session show", 4, "the session summary")
 
 
-app.add_typer(rig_app, name="rig")
+app.add_typer(rig_cli.app, name="rig")
 app.add_typer(session_app, name="session")
 app.add_typer(protocol_cli.app, name="protocol")
 

@@ -1,0 +1,130 @@
+"""`fesexo rig check|serve`: exercise the rig's devices once; keep a simulated rig up for other tools."""
+
+from __future__ import annotations
+
+import math
+import time
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from fesexo.cli.ui import console, guarded
+from fesexo.devices import STIMULATOR_MODELS
+from fesexo.hardware.connect import open_devices
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.protocol import load_protocol
+from fesexo.safety import Supervisor
+
+app = typer.Typer(help="Check the rig the protocol names, or serve the simulated rig.", no_args_is_help=True)
+
+ProtocolOpt = Annotated[
+    Path | None, typer.Option("--protocol", help="Protocol TOML (default: the built-in study).")
+]
+SubjectOpt = Annotated[str, typer.Option("--subject", help="Virtual subject id (simulated rig only).")]
+
+
+@app.command("check")
+@guarded
+def check(
+    protocol_file: ProtocolOpt = None,
+    subject: SubjectOpt = "S01",
+    realtime: Annotated[
+        bool, typer.Option("--realtime", help="Run the simulated rig on the wall clock.")
+    ] = False,
+) -> None:
+    """Connect, enable, hold the current angle for 1 s, one brief low stimulus per channel, release."""
+    protocol = load_protocol(protocol_file)
+    with ExitStack() as stack:
+        sim = None
+        if protocol.rig.kind == "sim":
+            sim = stack.enter_context(
+                SimulatedRig(protocol, subject, clock="realtime" if realtime else "lockstep")
+            )
+        devices = open_devices(protocol, sim)
+        stack.callback(devices.close)
+        st = protocol.rig.stimulator
+        sup = Supervisor(
+            protocol.safety,
+            devices.exo,
+            devices.stimulator,
+            st.kind,
+            devices.clock,
+            protocol.control.loop_period_s,
+            st.channels,
+            st.current_a,
+        )
+        paced = sim is None or realtime
+        with sup.signals():
+            state = sup.arm(protocol.stimulation.frequency_hz)
+            hold_rad = state.theta_rad
+            gains = protocol.control.pd
+            limit = protocol.safety.exo_torque_max_nm
+            period = protocol.control.loop_period_s
+            pulses: dict[str, str] = {}
+            muscles = list(st.channels)
+            pw_low = STIMULATOR_MODELS[st.kind].pulse_width_min_s
+            pulse_at = {round((i + 1) * 0.25 / period): m for i, m in enumerate(muscles)}
+            next_tick = time.perf_counter()
+            peak_err = 0.0
+            for k in range(round(1.0 / period)):
+                tau = gains.kp * (hold_rad - state.theta_rad) - gains.kd * state.theta_dot_rad_s
+                state = sup.command_torque(min(max(tau, -limit), limit))
+                peak_err = max(peak_err, abs(state.theta_rad - hold_rad))
+                if k in pulse_at:
+                    muscle = pulse_at[k]
+                    sup.single_pulse(muscle, pw_low)
+                    pulses[muscle] = (
+                        f"single pulse {pw_low * 1e6:.0f} µs at {st.current_a[muscle] * 1e3:.0f} mA: "
+                        "acknowledged"
+                    )
+                elif k % 100 == 0:
+                    sup.keep_alive()
+                if paced:
+                    next_tick += period
+                    time.sleep(max(0.0, next_tick - time.perf_counter()))
+            sup.release()
+    table = Table(title="rig check", header_style="bold")
+    table.add_column("device")
+    table.add_column("reported")
+    table.add_row(
+        "rig",
+        f"{protocol.rig.kind}" + (f" (virtual subject {subject})" if protocol.rig.kind == "sim" else ""),
+    )
+    table.add_row(
+        "exo drive",
+        f"{protocol.rig.exo.motor_model} id {protocol.rig.exo.motor_id}: held "
+        f"{math.degrees(hold_rad):.1f}° for 1 s (peak error {math.degrees(peak_err):.2f}°), "
+        f"{state.temperature_c} °C, fault {state.fault.name.lower()}",
+    )
+    for muscle in muscles:
+        table.add_row(f"stimulator ch {st.channels[muscle]} ({muscle})", pulses.get(muscle, "no pulse sent"))
+    table.add_row("released", "stimulation stopped, torque zero, motor mode exited")
+    console.print(table)
+
+
+@app.command("serve")
+@guarded
+def serve(protocol_file: ProtocolOpt = None, subject: SubjectOpt = "S01") -> None:
+    """Keep a real-time simulated rig running for external tools; Ctrl-C stops it cleanly."""
+    protocol = load_protocol(protocol_file)
+    with SimulatedRig(protocol, subject, clock="realtime") as rig:
+        info = rig.describe()
+        console.print(
+            f"simulated rig up: subject {info['subject']}, CAN [bold]{info['can']}[/] "
+            f"(python-can virtual, motor id {protocol.rig.exo.motor_id}, {protocol.rig.exo.motor_model}), "
+            f"stimulator [bold]{info['stimulator']}[/] (RehaStim 2, {protocol.rig.stimulator.baudrate} baud)"
+        )
+        console.print(
+            "the stimulator pty is open to any process; the python-can virtual bus is reachable "
+            "from this process only"
+        )
+        console.print("press Ctrl-C to stop")
+        console.file.flush()  # tools reading this through a pipe need the port path now
+        try:
+            while True:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            console.print("stopped")

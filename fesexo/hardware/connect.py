@@ -1,0 +1,63 @@
+"""Open the drivers for the rig a protocol names: the same drivers for real and simulated rigs."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+from fesexo.errors import ConfigError
+from fesexo.hardware.exo_can import ExoDrive
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.stimulator import RehaStim2, Stimulator
+from fesexo.protocol import Protocol
+
+LOCKSTEP_TIMEOUT_S = 0.5
+
+
+@dataclass
+class Devices:
+    exo: ExoDrive
+    stimulator: Stimulator
+    clock: Callable[[], float]
+
+    def close(self) -> None:
+        self.exo.close()
+        self.stimulator.close()
+
+
+def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices:
+    """Drivers for the protocol's rig; with a SimulatedRig, its CAN channel, pty and clock."""
+    rig = protocol.rig
+    exo_rig, port, clock = rig.exo, rig.stimulator.port, time.monotonic
+    reply_timeout_s = protocol.safety.can_reply_timeout_s
+    ack_timeout_s = protocol.safety.stimulator_ack_timeout_s
+    if rig.kind == "sim":
+        if sim is None:
+            raise ConfigError(
+                "rig.kind is sim but no simulated rig is running",
+                hint="start a SimulatedRig (fesexo does this for you on the sim rig)",
+            )
+        exo_rig = replace(rig.exo, channel=sim.can_channel)
+        port = sim.stimulator_port
+        clock = sim.now
+        if sim.clock_mode == "lockstep":
+            # Lockstep time is simulated: a wall-clock deadline says nothing about the rig there, and
+            # thread hand-offs on a loaded machine can take longer than a real drive's reply. A reply
+            # that never comes is still caught, after LOCKSTEP_TIMEOUT_S of wall time.
+            reply_timeout_s = max(reply_timeout_s, LOCKSTEP_TIMEOUT_S)
+            ack_timeout_s = max(ack_timeout_s, LOCKSTEP_TIMEOUT_S)
+    if rig.stimulator.kind != "rehastim2":
+        raise ConfigError(
+            f"no driver for stimulator kind {rig.stimulator.kind!r} yet",
+            hint='use rig.stimulator.kind = "rehastim2"',
+        )
+    exo = ExoDrive(exo_rig, reply_timeout_s)
+    stim = RehaStim2(port, rig.stimulator.baudrate, ack_timeout_s, clock=clock)
+    exo.open()
+    try:
+        stim.open()
+    except Exception:
+        exo.close()
+        raise
+    return Devices(exo, stim, clock)

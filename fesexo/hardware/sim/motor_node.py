@@ -1,0 +1,132 @@
+"""A simulated CubeMars AK drive on a python-can virtual bus, acting on the simulated Body.
+
+It answers every frame like the real drive: motor mode on/off, set zero, MIT set-points with
+the impedance law τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, replies with position, velocity,
+torque, temperature and error code, and zeroes its torque by itself when commands stop for
+100 ms. In lockstep each set-point advances the body by one control period.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import can
+
+from fesexo.errors import ProtocolError
+from fesexo.hardware import cubemars
+from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply, Special
+from fesexo.hardware.sim.body import Body
+from fesexo.hardware.sim.stimulator import StimulationOutputs
+
+COMMAND_TIMEOUT_S = 0.1
+HOST_ID = 0
+
+
+@dataclass
+class MotorFaults:
+    """Fault-injection hook of the simulated drive (tests and fault drills only)."""
+
+    drop_replies: int = 0  # swallow this many replies
+    error_code: MotorFault = MotorFault.NONE  # report this error from now on
+    log: list[str] = field(default_factory=list)
+
+
+class SimulatedMotorNode:
+    """The far side of the CAN wire: one AK drive moving the simulated elbow."""
+
+    def __init__(
+        self,
+        body: Body,
+        outputs: StimulationOutputs,
+        channel: str,
+        motor_id: int,
+        model_name: str,
+        lock: threading.Lock,
+        lockstep: bool = True,
+    ) -> None:
+        self.body = body
+        self.outputs = outputs
+        self.channel = channel
+        self.motor_id = motor_id
+        self.model = cubemars.model(model_name)
+        self.lock = lock
+        self.lockstep = lockstep
+        self.faults = MotorFaults()
+        self.enabled = False
+        self.zero_offset_rad = 0.0
+        self.setpoint = MotorCommand()
+        self.last_command_s = 0.0
+        self.frames_rejected = 0
+        self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name=f"sim-motor-{motor_id}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._bus.shutdown()
+
+    def motor_torque_nm(self) -> float:
+        """Torque the drive applies now for its set-point (zero when disabled or timed out)."""
+        b = self.body
+        if not self.enabled or b.time_s - self.last_command_s > COMMAND_TIMEOUT_S:
+            return 0.0
+        sp = self.setpoint
+        theta = b.theta_rad - self.zero_offset_rad
+        tau = (
+            sp.kp * (sp.position_rad - theta) + sp.kd * (sp.velocity_rad_s - b.theta_dot_rad_s) + sp.torque_nm
+        )
+        limit = self.model.torque_max_nm
+        return min(max(tau, -limit), limit)
+
+    def advance(self) -> None:
+        """One control period of the body with the drive's torque and the stimulator's outputs."""
+        bi, tri = self.outputs.muscle_outputs(self.body.time_s)
+        self.body.step(self.motor_torque_nm(), bi[0], tri[0], bi[1], tri[1])
+
+    def _reply(self) -> None:
+        if self.faults.drop_replies > 0:
+            self.faults.drop_replies -= 1
+            return
+        reading = self.body.sense()
+        reply = MotorReply(
+            self.motor_id,
+            reading.theta_rad - self.zero_offset_rad,
+            reading.theta_dot_rad_s,
+            reading.tau_exo_nm,
+            30,
+            self.faults.error_code,
+        )
+        data = cubemars.encode_reply(reply, self.model)
+        self._bus.send(can.Message(arbitration_id=HOST_ID, data=data, is_extended_id=False))
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            msg = self._bus.recv(timeout=0.05)
+            if msg is None or msg.arbitration_id != self.motor_id:
+                continue
+            with self.lock:
+                try:
+                    frame = cubemars.decode_command(bytes(msg.data), self.model)
+                except ProtocolError:
+                    self.frames_rejected += 1
+                    continue
+                if frame is Special.ENTER:
+                    self.enabled = True
+                    self.last_command_s = self.body.time_s
+                    self.setpoint = MotorCommand()
+                elif frame is Special.EXIT:
+                    self.enabled = False
+                    self.setpoint = MotorCommand()
+                elif frame is Special.ZERO:
+                    self.zero_offset_rad = self.body.theta_rad
+                elif isinstance(frame, MotorCommand):
+                    self.setpoint = frame
+                    self.last_command_s = self.body.time_s
+                    if self.lockstep:
+                        self.advance()
+                self._reply()

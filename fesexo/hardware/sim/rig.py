@@ -1,0 +1,133 @@
+"""`SimulatedRig`: the virtual subject in the virtual exoskeleton, behind real-protocol devices.
+
+It builds the Body from a protocol and a subject id, puts a simulated AK drive on a python-can
+virtual bus and a simulated RehaStim 2 on a pty, and exposes the CAN channel and the serial
+port path so any client (fesexo's drivers or a third party's tools) can connect.
+
+Clocks: ``lockstep`` advances simulated time by one control period per motor set-point
+(deterministic, as fast as the machine allows); ``realtime`` advances the body on the wall clock.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import threading
+import time
+from types import TracebackType
+
+from fesexo.devices import MOTOR_MODELS
+from fesexo.dynamics import JointStops
+from fesexo.errors import ConfigError
+from fesexo.hardware.sim.body import Body
+from fesexo.hardware.sim.motor_node import SimulatedMotorNode
+from fesexo.hardware.sim.stimulator import SimulatedRehaStim2, StimulationOutputs
+from fesexo.hardware.sim.subject import VirtualSubject, draw_subject
+from fesexo.protocol import Protocol
+
+CLOCKS = ("lockstep", "realtime")
+_rig_numbers = itertools.count(1)
+
+
+class SimulatedRig:
+    """Context manager owning the simulated body and devices of one subject."""
+
+    def __init__(
+        self,
+        protocol: Protocol,
+        subject_id: str,
+        clock: str = "lockstep",
+        noise: bool = True,
+        theta0_rad: float | None = None,
+    ) -> None:
+        if clock not in CLOCKS:
+            raise ConfigError(f"unknown clock {clock!r}", hint=f"use one of {', '.join(CLOCKS)}")
+        if protocol.rig.stimulator.kind != "rehastim2":
+            raise ConfigError(
+                f"the simulated rig has no {protocol.rig.stimulator.kind} stimulator yet",
+                hint='set rig.stimulator.kind = "rehastim2" for the simulated rig',
+            )
+        self.protocol = protocol
+        self.clock_mode = clock
+        self.subject: VirtualSubject = draw_subject(subject_id, protocol.rig.cohort_seed)
+        s = protocol.safety
+        self.body = Body(
+            self.subject,
+            dt_s=protocol.control.loop_period_s,
+            stops=JointStops(s.joint_min_rad, s.joint_max_rad),
+            torque_limit_nm=MOTOR_MODELS[protocol.rig.exo.motor_model].torque_max_nm,
+            noise=noise,
+            theta0_rad=theta0_rad,
+        )
+        # a channel of its own, so several rigs in one process never hear each other
+        self.can_channel = f"{protocol.rig.exo.channel}-{os.getpid()}-{next(_rig_numbers)}"
+        self.lock = threading.Lock()
+        self.outputs = StimulationOutputs(protocol.rig.stimulator.channels)
+        self._t0 = time.monotonic()
+        self.motor = SimulatedMotorNode(
+            self.body,
+            self.outputs,
+            self.can_channel,
+            protocol.rig.exo.motor_id,
+            protocol.rig.exo.motor_model,
+            self.lock,
+            lockstep=clock == "lockstep",
+        )
+        self.stimulator = SimulatedRehaStim2(
+            self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
+        )
+        self._stop = threading.Event()
+        self._stepper: threading.Thread | None = None
+
+    @property
+    def stimulator_port(self) -> str:
+        return self.stimulator.port
+
+    def now(self) -> float:
+        """The rig's clock: simulated time in lockstep, wall time since start in real time."""
+        return self.body.time_s if self.clock_mode == "lockstep" else time.monotonic() - self._t0
+
+    def rest(self, duration_s: float) -> None:
+        """The subject rests (fatigue recovers); in lockstep simulated time jumps ahead."""
+        with self.lock:
+            self.body.rest(duration_s)
+
+    def __enter__(self) -> SimulatedRig:
+        self.motor.start()
+        self.stimulator.start()
+        if self.clock_mode == "realtime":
+            self._stepper = threading.Thread(target=self._run_realtime, name="sim-body", daemon=True)
+            self._stepper.start()
+        return self
+
+    def _run_realtime(self) -> None:
+        period = self.body.dt_s
+        next_tick = time.perf_counter()
+        while not self._stop.is_set():
+            next_tick += period
+            with self.lock:
+                self.motor.advance()
+            delay = next_tick - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.05:  # far behind (machine stalled): do not try to catch up in a burst
+                next_tick = time.perf_counter()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._stop.set()
+        if self._stepper is not None:
+            self._stepper.join(timeout=2.0)
+        self.motor.stop()
+        self.stimulator.stop()
+
+    def describe(self) -> dict[str, str]:
+        return {
+            "subject": self.subject.subject_id,
+            "clock": self.clock_mode,
+            "can": f"virtual:{self.can_channel}",
+            "stimulator": self.stimulator_port,
+            "theta_deg": f"{math.degrees(self.body.theta_rad):.1f}",
+        }

@@ -1,0 +1,223 @@
+"""A simulated Hasomed RehaStim 2 (ScienceMode 2) on a pty pair, stimulating the simulated body.
+
+The driver opens the pty's slave path like any serial port. The device sends Init every 500 ms
+until acknowledged, runs channel-list mode, enforces the real device's limits (pw 0 or
+20–500 µs, current 0–130 mA in 2 mA steps), acknowledges every command, reports stimulation
+errors, and stops stimulating when no valid packet has arrived for 1200 ms.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import tty
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from fesexo.devices import STIMULATOR_MODELS
+from fesexo.errors import ProtocolError
+from fesexo.hardware import sciencemode2 as sm
+
+WATCHDOG_S = 1.2
+INIT_PERIOD_S = 0.5
+REHASTIM2 = STIMULATOR_MODELS["rehastim2"]
+
+
+class StimulationOutputs:
+    """What the stimulator currently delivers on each electrode, read by the body each period."""
+
+    def __init__(self, channel_of: dict[str, int]) -> None:
+        self.channel_of = dict(channel_of)
+        self._pw_s: dict[int, float] = {}
+        self._current_a: dict[int, float] = {}
+        self._until_s: dict[int, float] = {}  # single pulses end at this time
+
+    def set(self, channel: int, pw_s: float, current_a: float, until_s: float = float("inf")) -> None:
+        self._pw_s[channel], self._current_a[channel], self._until_s[channel] = pw_s, current_a, until_s
+
+    def stop_all(self) -> None:
+        self._pw_s.clear()
+        self._current_a.clear()
+        self._until_s.clear()
+
+    def delivering(self) -> bool:
+        return any(pw > 0 for pw in self._pw_s.values())
+
+    def muscle_outputs(self, now_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """((pw_s, current_a) of the biceps, (pw_s, current_a) of the triceps) at this time."""
+        out = []
+        for muscle in ("biceps", "triceps"):
+            ch = self.channel_of[muscle]
+            if self._until_s.get(ch, -1.0) < now_s:
+                out.append((0.0, 0.0))
+            else:
+                out.append((self._pw_s.get(ch, 0.0), self._current_a.get(ch, 0.0)))
+        return out[0], out[1]
+
+
+@dataclass
+class StimulatorFaults:
+    """Fault-injection hook of the simulated stimulator (tests and fault drills only)."""
+
+    silent: bool = False  # stop answering altogether
+    drop_acks: int = 0
+    garble_next: int = 0  # corrupt the CRC of this many outgoing frames
+    log: list[str] = field(default_factory=list)
+
+
+def open_pty() -> tuple[int, str]:
+    """A raw pty pair: (master fd for the device, slave path for the driver)."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    tty.setraw(master)
+    path = os.ttyname(slave)
+    os.close(slave)
+    return master, path
+
+
+class SimulatedRehaStim2:
+    """The far side of the serial line: a RehaStim 2 in ScienceMode 2."""
+
+    def __init__(
+        self,
+        outputs: StimulationOutputs,
+        clock: Callable[[], float],
+        lock: threading.Lock,
+        pulse_period_s: float = 0.025,
+    ) -> None:
+        self.outputs = outputs
+        self.clock = clock
+        self.lock = lock
+        self.pulse_period_s = pulse_period_s
+        self.faults = StimulatorFaults()
+        self.master_fd, self.port = open_pty()
+        self._slave_keepalive = os.open(
+            self.port, os.O_RDWR | os.O_NOCTTY
+        )  # keeps the pty up between clients
+        self.initialised = False
+        self.active_channels: tuple[int, ...] = ()
+        self.mode_ready = False
+        self.last_valid_s = clock()
+        self.watchdog_expired = 0
+        self.frames_rejected = 0
+        self._packet = 0
+        self._last_init_s = -1e9
+        self._reader = sm.FrameReader()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="sim-rehastim2", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        os.close(self._slave_keepalive)
+        os.close(self.master_fd)
+
+    def _send(self, msg: sm.Message) -> None:
+        frame = bytearray(sm.encode(self._packet, msg))
+        self._packet = (self._packet + 1) & 0xFF
+        if self.faults.garble_next > 0:
+            self.faults.garble_next -= 1
+            frame[2] ^= 0x01
+        os.write(self.master_fd, bytes(frame))
+
+    def _ack(self, command: sm.Command, result: sm.AckResult) -> None:
+        if self.faults.drop_acks > 0:
+            self.faults.drop_acks -= 1
+            return
+        self._send(sm.Ack(command, result))
+
+    def report_error(self, code: sm.StimulationErrorCode) -> None:
+        """The device detected a fault (electrode off, emergency switch, module): stop and report."""
+        with self.lock:
+            self.outputs.stop_all()
+            self.mode_ready = False
+            self._send(sm.StimulationError(code))
+
+    def _valid_pulse(self, pw_us: int, current_ma: int) -> bool:
+        pw_ok = pw_us == 0 or REHASTIM2.pulse_width_min_s * 1e6 <= pw_us <= REHASTIM2.pulse_width_max_s * 1e6
+        current_ok = 0 <= current_ma <= REHASTIM2.current_max_a * 1e3 and current_ma % 2 == 0
+        return pw_ok and current_ok
+
+    def _handle(self, msg: sm.Message) -> None:
+        now = self.clock()
+        if isinstance(msg, sm.Ack) and msg.command == sm.Command.INIT_ACK:
+            self.initialised = True
+        elif isinstance(msg, sm.Watchdog):
+            pass
+        elif not self.initialised:
+            return  # the real device ignores commands before the handshake
+        elif isinstance(msg, sm.InitChannelListMode):
+            ok = msg.mode in (0, 1, 2) and msg.active_mask != 0 and msg.main_interval_ms >= 1.0
+            self.active_channels = tuple(ch + 1 for ch in range(8) if msg.active_mask >> ch & 1)
+            self.mode_ready = ok
+            self._ack(
+                sm.Command.INIT_CHANNEL_LIST_MODE_ACK, sm.AckResult.OK if ok else sm.AckResult.PARAMETER_ERROR
+            )
+        elif isinstance(msg, sm.StartChannelListMode):
+            if not self.mode_ready:
+                self._ack(sm.Command.START_CHANNEL_LIST_MODE_ACK, sm.AckResult.WRONG_MODE)
+            elif len(msg.pulses) != len(self.active_channels) or not all(
+                self._valid_pulse(p.pulse_width_us, p.current_ma) for p in msg.pulses
+            ):
+                self._ack(sm.Command.START_CHANNEL_LIST_MODE_ACK, sm.AckResult.PARAMETER_ERROR)
+            else:
+                for ch, p in zip(self.active_channels, msg.pulses, strict=True):
+                    self.outputs.set(ch, p.pulse_width_us * 1e-6, p.current_ma * 1e-3)
+                self._ack(sm.Command.START_CHANNEL_LIST_MODE_ACK, sm.AckResult.OK)
+        elif isinstance(msg, sm.StopChannelListMode):
+            self.outputs.stop_all()
+            self.mode_ready = False
+            self._ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK, sm.AckResult.OK)
+        elif isinstance(msg, sm.SinglePulse):
+            if not 1 <= msg.channel <= 8 or not self._valid_pulse(msg.pulse_width_us, msg.current_ma):
+                self._ack(sm.Command.SINGLE_PULSE_ACK, sm.AckResult.PARAMETER_ERROR)
+            else:
+                self.outputs.set(
+                    msg.channel,
+                    msg.pulse_width_us * 1e-6,
+                    msg.current_ma * 1e-3,
+                    until_s=now + self.pulse_period_s,
+                )
+                self._ack(sm.Command.SINGLE_PULSE_ACK, sm.AckResult.OK)
+
+    def poll(self) -> None:
+        """Housekeeping on the device clock: Init until acknowledged, the 1200 ms watchdog."""
+        now = self.clock()
+        wall = (
+            time.monotonic()
+        )  # Init is repeated in wall time: lockstep time stands still until a trial runs
+        if not self.initialised and wall - self._last_init_s >= INIT_PERIOD_S and not self.faults.silent:
+            self._last_init_s = wall
+            self._send(sm.Init(version=1))
+        if now - self.last_valid_s > WATCHDOG_S and (self.outputs.delivering() or self.mode_ready):
+            self.outputs.stop_all()
+            self.mode_ready = False
+            self.watchdog_expired += 1
+
+    def _serve(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            with self.lock:
+                self.poll()
+            ready, _, _ = select.select([self.master_fd], [], [], 0.005)
+            if not ready:
+                continue
+            try:
+                data = os.read(self.master_fd, 4096)
+            except OSError:
+                return
+            with self.lock:
+                for frame in self._reader.feed(data):
+                    try:
+                        _, msg = sm.decode(frame)
+                    except ProtocolError:
+                        self.frames_rejected += 1
+                        continue
+                    self.last_valid_s = self.clock()
+                    if not self.faults.silent:
+                        self._handle(msg)

@@ -1,0 +1,268 @@
+"""The safety supervisor: the one gate between every controller and every device command.
+
+Limits come from the devices, the protocol and the subject's calibration. Any violation or
+fault (out-of-range or non-finite request, device error, lost reply, stale or jumping encoder,
+joint or velocity limit, too many deadline misses, SIGINT/SIGTERM) drives the rig to the safe
+state — stimulation stopped, zero torque, motor mode exited — records an event, and raises
+SafetyStop. Controllers saturate their own outputs; the supervisor never sends a request it
+would have to alter, except for soft joint limits and pulse-width slew limiting.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from types import FrameType
+
+from fesexo.devices import STIMULATOR_MODELS
+from fesexo.errors import DeviceError, SafetyStop
+from fesexo.hardware.exo_can import ExoDrive, JointState
+from fesexo.hardware.stimulator import Stimulator
+from fesexo.protocol import Safety
+
+SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """Something the session file must record: when (rig clock), what kind, details."""
+
+    time_s: float
+    kind: str
+    detail: str
+
+
+class Interrupted(SafetyStop):
+    """SIGINT or SIGTERM: the rig is in the safe state; exit 130 or 143."""
+
+    def __init__(self, signum: int) -> None:
+        name = signal.Signals(signum).name
+        super().__init__(f"stopped by {name}: rig is in the safe state", hint="rerun the command to resume")
+        self.exit_code = SIGNAL_EXIT_CODES.get(signal.Signals(signum), 1)
+
+
+class Supervisor:
+    """Checks and forwards exo torque and pulse-width commands; trips to the safe state on any fault."""
+
+    def __init__(
+        self,
+        safety: Safety,
+        exo: ExoDrive,
+        stimulator: Stimulator,
+        stimulator_kind: str,
+        clock: Callable[[], float],
+        period_s: float,
+        channels: dict[str, int],
+        current_a: dict[str, float],
+        pw_max_s: dict[str, float] | None = None,
+    ) -> None:
+        self.safety = safety
+        self.exo = exo
+        self.stimulator = stimulator
+        self.device = STIMULATOR_MODELS[stimulator_kind]
+        self.clock = clock
+        self.period_s = period_s
+        self.channels = dict(channels)
+        self.current_a = dict(current_a)
+        ceiling = min(safety.pulse_width_max_s, self.device.pulse_width_max_s)
+        self.pw_max_s = {m: min(ceiling, (pw_max_s or {}).get(m, ceiling)) for m in channels}
+        self.events: list[SafetyEvent] = []
+        self.armed = False
+        self.tripped = False
+        self.pending_signal: int | None = None
+        self.deadline_misses = 0
+        self._pw_last = dict.fromkeys(channels, 0.0)
+        self._last_state: JointState | None = None
+        self._same_count = 0
+
+    # ------------------------------------------------------------------ events
+    def record(self, kind: str, detail: str) -> None:
+        self.events.append(SafetyEvent(self.clock(), kind, detail))
+
+    def trip(self, kind: str, detail: str) -> SafetyStop:
+        """Safe state now, the event recorded; returns the SafetyStop for the caller to raise."""
+        self.record(kind, detail)
+        self.safe_state()
+        if kind == "signal" and self.pending_signal is not None:
+            return Interrupted(self.pending_signal)
+        return SafetyStop(
+            f"safety stop ({kind}): {detail}", hint="check the subject and the rig, then re-arm"
+        )
+
+    def safe_state(self) -> None:
+        """Stimulation off, zero torque, motor released. Each step is tried; failures are recorded."""
+        self.tripped = True
+        self.armed = False
+        try:
+            self.stimulator.stop()
+        except DeviceError as exc:
+            self.record("safe-state", f"stimulator stop failed: {exc}")
+        try:
+            self.exo.disable()
+        except DeviceError as exc:
+            self.record("safe-state", f"motor release failed: {exc}")
+        self._pw_last = dict.fromkeys(self.channels, 0.0)
+
+    # ------------------------------------------------------------------ arming
+    def arm(self, frequency_hz: float) -> JointState:
+        """Check limits, configure the stimulator, enable the exo; refuse outside the joint limits."""
+        for muscle, current in self.current_a.items():
+            if not 0.0 < current <= min(self.safety.current_max_a, self.device.current_max_a):
+                raise self.trip(
+                    "current-limit", f"{muscle} current {current * 1e3:.0f} mA is above the limit"
+                )
+        try:
+            self.stimulator.configure(self.channels, self.current_a, frequency_hz)
+            state = self.exo.enable()
+        except DeviceError as exc:
+            raise self.trip("device", str(exc)) from exc
+        if not self.safety.joint_min_rad <= state.theta_rad <= self.safety.joint_max_rad:
+            raise self.trip(
+                "joint-limit",
+                f"refusing to enable at {math.degrees(state.theta_rad):.1f}°, outside the joint limits",
+            )
+        self.armed, self.tripped = True, False
+        self._last_state, self._same_count = state, 0
+        self.deadline_misses = 0
+        self.record("armed", f"at {math.degrees(state.theta_rad):.1f}°")
+        return state
+
+    def release(self) -> None:
+        """Normal end: stimulation off, torque zero, motor mode exited."""
+        if self.armed:
+            self.safe_state()
+            self.tripped = False
+            self.record("released", "normal end")
+
+    # ------------------------------------------------------------------ commands
+    def _check_signal(self) -> None:
+        if self.pending_signal is not None:
+            raise self.trip("signal", signal.Signals(self.pending_signal).name)
+
+    def command_torque(self, tau_exo_nm: float) -> JointState:
+        """Send one exo torque through the limits; returns the checked joint state."""
+        self._check_signal()
+        if not self.armed:
+            raise SafetyStop("rig is not armed", hint="arm the rig before commanding it")
+        limit = self.safety.exo_torque_max_nm
+        if not math.isfinite(tau_exo_nm):
+            raise self.trip("nan", f"controller returned exo torque {tau_exo_nm}")
+        if abs(tau_exo_nm) > limit + 1e-9:
+            raise self.trip("torque-limit", f"exo torque {tau_exo_nm:.2f} N·m requested, limit {limit:g} N·m")
+        tau = tau_exo_nm + self._soft_limit_torque()
+        tau = min(max(tau, -limit), limit)
+        try:
+            state = self.exo.command_torque(tau)
+        except DeviceError as exc:
+            raise self.trip("device", str(exc)) from exc
+        self._check_state(state)
+        return state
+
+    def _soft_limit_torque(self) -> float:
+        st = self._last_state
+        if st is None:
+            return 0.0
+        s = self.safety
+        if st.theta_rad < s.soft_min_rad:
+            return s.soft_limit_stiffness_nm_per_rad * (
+                s.soft_min_rad - st.theta_rad
+            ) - s.soft_limit_damping_nms * min(st.theta_dot_rad_s, 0.0)
+        if st.theta_rad > s.soft_max_rad:
+            return -s.soft_limit_stiffness_nm_per_rad * (
+                st.theta_rad - s.soft_max_rad
+            ) - s.soft_limit_damping_nms * max(st.theta_dot_rad_s, 0.0)
+        return 0.0
+
+    def _check_state(self, state: JointState) -> None:
+        s = self.safety
+        if not (math.isfinite(state.theta_rad) and math.isfinite(state.theta_dot_rad_s)):
+            raise self.trip("encoder", "non-finite joint state")
+        if not s.joint_min_rad <= state.theta_rad <= s.joint_max_rad:
+            raise self.trip("joint-limit", f"elbow at {math.degrees(state.theta_rad):.1f}°")
+        if abs(state.theta_dot_rad_s) > s.velocity_max_rad_s:
+            raise self.trip("velocity-limit", f"elbow moving at {math.degrees(state.theta_dot_rad_s):.0f}°/s")
+        last = self._last_state
+        if last is not None:
+            if abs(state.theta_rad - last.theta_rad) > 3.0 * s.velocity_max_rad_s * self.period_s:
+                raise self.trip(
+                    "encoder-jump",
+                    f"angle jumped {math.degrees(state.theta_rad - last.theta_rad):.1f}° in one period",
+                )
+            same = (state.theta_rad, state.theta_dot_rad_s, state.tau_exo_nm) == (
+                last.theta_rad,
+                last.theta_dot_rad_s,
+                last.tau_exo_nm,
+            )
+            self._same_count = self._same_count + 1 if same else 0
+            if self._same_count > s.encoder_stale_periods:
+                raise self.trip("stale-encoder", f"joint state frozen for {self._same_count} periods")
+        self._last_state = state
+
+    def set_pulse_widths(self, pw_s: dict[str, float]) -> dict[str, float]:
+        """Send per-muscle pulse widths within the limits (slew-limited); returns what was sent."""
+        self._check_signal()
+        if not self.armed:
+            raise SafetyStop("rig is not armed", hint="arm the rig before stimulating")
+        sent = {}
+        for muscle in self.channels:
+            pw = pw_s.get(muscle, 0.0)
+            if not math.isfinite(pw) or pw < 0.0:
+                raise self.trip("nan", f"{muscle} pulse width {pw} requested")
+            if pw > self.pw_max_s[muscle] + 1e-12:
+                raise self.trip(
+                    "pw-limit",
+                    f"{muscle} pulse width {pw * 1e6:.0f} µs requested, limit "
+                    f"{self.pw_max_s[muscle] * 1e6:.0f} µs",
+                )
+            step = self.safety.pw_slew_max_s
+            last = self._pw_last[muscle]
+            sent[muscle] = min(max(pw, last - step), last + step)
+        try:
+            self.stimulator.set_pulse_widths(sent)
+        except DeviceError as exc:
+            raise self.trip("stimulator", str(exc)) from exc
+        self._pw_last = sent
+        return sent
+
+    def single_pulse(self, muscle: str, pw_s: float) -> None:
+        """One pulse on one muscle's channel, within the same pulse-width limits."""
+        self._check_signal()
+        if not self.armed:
+            raise SafetyStop("rig is not armed", hint="arm the rig before stimulating")
+        if not math.isfinite(pw_s) or not 0.0 <= pw_s <= self.pw_max_s[muscle] + 1e-12:
+            raise self.trip("pw-limit", f"{muscle} single pulse of {pw_s * 1e6:.0f} µs requested")
+        try:
+            self.stimulator.single_pulse(muscle, pw_s)
+        except DeviceError as exc:
+            raise self.trip("stimulator", str(exc)) from exc
+
+    def keep_alive(self) -> None:
+        self._check_signal()
+        try:
+            self.stimulator.keep_alive()
+        except DeviceError as exc:
+            raise self.trip("stimulator", str(exc)) from exc
+
+    def deadline_missed(self, late_s: float) -> None:
+        self.deadline_misses += 1
+        if self.deadline_misses > self.safety.deadline_miss_budget:
+            raise self.trip(
+                "deadline", f"{self.deadline_misses} deadline misses (last {late_s * 1e3:.1f} ms late)"
+            )
+
+    @contextmanager
+    def signals(self) -> Iterator[None]:
+        """While inside, SIGINT/SIGTERM make the next command trip to the safe state."""
+
+        def handler(signum: int, _frame: FrameType | None) -> None:
+            self.pending_signal = signum
+
+        previous = {sig: signal.signal(sig, handler) for sig in SIGNAL_EXIT_CODES}
+        try:
+            yield
+        finally:
+            for sig, old in previous.items():
+                signal.signal(sig, old)

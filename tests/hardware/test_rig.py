@@ -1,0 +1,269 @@
+"""Drivers against the simulated devices over the real wire protocols, and the supervisor's faults."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import pytest
+
+from fesexo.errors import DeviceError, SafetyStop
+from fesexo.hardware import sciencemode2 as sm
+from fesexo.hardware.connect import Devices, open_devices
+from fesexo.hardware.cubemars import MotorFault
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.protocol import Protocol
+from fesexo.safety import Supervisor
+
+
+@dataclass
+class Bench:
+    rig: SimulatedRig
+    devices: Devices
+    supervisor: Supervisor
+
+
+@pytest.fixture
+def bench(protocol: Protocol) -> Iterator[Bench]:
+    with SimulatedRig(protocol, "S01") as rig:
+        devices = open_devices(protocol, rig)
+        sup = Supervisor(
+            protocol.safety,
+            devices.exo,
+            devices.stimulator,
+            "rehastim2",
+            devices.clock,
+            protocol.control.loop_period_s,
+            protocol.rig.stimulator.channels,
+            protocol.rig.stimulator.current_a,
+        )
+        sup.arm(protocol.stimulation.frequency_hz)
+        try:
+            yield Bench(rig, devices, sup)
+        finally:
+            devices.close()
+
+
+def _hold(bench: Bench, steps: int, angle_rad: float = -0.6, pw_bi: float = 0.0) -> None:
+    st = bench.devices.exo.last
+    assert st is not None
+    for k in range(steps):
+        if k % 25 == 0:
+            bench.supervisor.set_pulse_widths({"biceps": pw_bi, "triceps": 0.0})
+        tau = 30.0 * (angle_rad - st.theta_rad) - 2.0 * st.theta_dot_rad_s
+        st = bench.supervisor.command_torque(max(-8.0, min(8.0, tau)))
+
+
+def _assert_safe(bench: Bench, kind: str) -> None:
+    assert bench.supervisor.tripped
+    assert any(e.kind == kind for e in bench.supervisor.events), bench.supervisor.events
+    assert not bench.rig.outputs.delivering()
+    assert not bench.rig.motor.enabled
+    assert bench.rig.motor.motor_torque_nm() == 0.0
+
+
+def test_exo_driver_commands_torque_and_reads_the_joint(bench: Bench) -> None:
+    _hold(bench, 1500)
+    st = bench.devices.exo.last
+    assert st is not None
+    assert st.theta_rad == pytest.approx(bench.rig.body.theta_rad, abs=1e-3)
+    assert st.theta_rad == pytest.approx(-0.6, abs=0.03)
+    assert bench.rig.body.time_s == pytest.approx(1.5, abs=1e-6)  # lockstep: one period per exchange
+
+
+def test_stimulator_driver_sets_pulse_widths_on_the_body(bench: Bench, protocol: Protocol) -> None:
+    _hold(bench, 200, pw_bi=40e-6)
+    (pw, current), (pw_tri, _) = bench.rig.outputs.muscle_outputs(bench.rig.now())
+    assert pw == pytest.approx(40e-6) and current == pytest.approx(0.060) and pw_tri == 0.0
+    _hold(bench, 600, pw_bi=40e-6)
+    assert bench.rig.body.fes_torque_nm() > 0.0
+
+
+def test_device_side_limits_refuse_what_the_driver_should_never_send(bench: Bench) -> None:
+    stim = bench.devices.stimulator
+    with pytest.raises(DeviceError, match="refused"):
+        stim.set_pulse_widths({"biceps": 600e-6})  # above the RehaStim 2's 500 µs
+    assert not bench.rig.outputs.delivering()
+    # the motor node clamps to the AK80-9's own range whatever it is sent
+    bench.devices.exo.command_torque(40.0)
+    assert bench.rig.body.tau_exo_nm == pytest.approx(18.0)
+
+
+def test_out_of_range_pulse_width_is_never_sent(bench: Bench) -> None:
+    with pytest.raises(SafetyStop, match="pw-limit"):
+        bench.supervisor.set_pulse_widths({"biceps": 700e-6})
+    _assert_safe(bench, "pw-limit")
+
+
+def test_torque_request_above_limit_is_never_sent(bench: Bench) -> None:
+    with pytest.raises(SafetyStop, match="torque-limit"):
+        bench.supervisor.command_torque(9.0)
+    _assert_safe(bench, "torque-limit")
+    assert bench.rig.motor.setpoint.torque_nm == 0.0
+
+
+def test_nan_command_trips(bench: Bench) -> None:
+    with pytest.raises(SafetyStop, match="nan"):
+        bench.supervisor.command_torque(float("nan"))
+    _assert_safe(bench, "nan")
+
+
+def test_current_above_limit_is_refused_at_arming(protocol: Protocol) -> None:
+    with SimulatedRig(protocol, "S02") as rig:
+        devices = open_devices(protocol, rig)
+        sup = Supervisor(
+            protocol.safety,
+            devices.exo,
+            devices.stimulator,
+            "rehastim2",
+            devices.clock,
+            protocol.control.loop_period_s,
+            protocol.rig.stimulator.channels,
+            {"biceps": 0.090, "triceps": 0.060},
+        )
+        with pytest.raises(SafetyStop, match="current-limit"):
+            sup.arm(40.0)
+        assert not rig.motor.enabled
+        devices.close()
+
+
+def test_stimulator_error_packet_trips(bench: Bench) -> None:
+    _hold(bench, 100, pw_bi=30e-6)
+    bench.rig.stimulator.report_error(sm.StimulationErrorCode.ELECTRODE)
+    with pytest.raises(SafetyStop, match="electrode"):
+        _hold(bench, 100, pw_bi=30e-6)
+    _assert_safe(bench, "stimulator")
+
+
+def test_missing_acknowledgement_trips(bench: Bench) -> None:
+    bench.rig.stimulator.faults.drop_acks = 1
+    with pytest.raises(SafetyStop, match="acknowledge"):
+        _hold(bench, 30, pw_bi=30e-6)
+    _assert_safe(bench, "stimulator")
+
+
+def test_stimulator_watchdog_stops_stimulation_without_keep_alive(bench: Bench) -> None:
+    _hold(bench, 100, pw_bi=30e-6)
+    assert bench.rig.outputs.delivering()
+    st = bench.devices.exo.last
+    assert st is not None
+    for _ in range(1300):  # 1.3 s without any stimulator packet
+        st = bench.supervisor.command_torque(max(-8.0, min(8.0, 30.0 * (-0.6 - st.theta_rad))))
+    bench.rig.stimulator.poll()
+    assert bench.rig.stimulator.watchdog_expired == 1
+    assert not bench.rig.outputs.delivering()
+
+
+def test_keep_alive_holds_the_stimulator_watchdog_off(bench: Bench) -> None:
+    _hold(bench, 100, pw_bi=30e-6)
+    st = bench.devices.exo.last
+    assert st is not None
+    for _ in range(2000):
+        bench.supervisor.keep_alive()
+        st = bench.supervisor.command_torque(max(-8.0, min(8.0, 30.0 * (-0.6 - st.theta_rad))))
+    bench.rig.stimulator.poll()
+    assert bench.rig.stimulator.watchdog_expired == 0
+    assert bench.rig.outputs.delivering()
+
+
+def test_lost_can_replies_trip(bench: Bench) -> None:
+    bench.rig.motor.faults.drop_replies = 1
+    with pytest.raises(SafetyStop, match="no reply"):
+        _hold(bench, 10)
+    _assert_safe(bench, "device")
+
+
+def test_motor_error_code_trips(bench: Bench) -> None:
+    bench.rig.motor.faults.error_code = MotorFault.OVER_TEMPERATURE
+    with pytest.raises(SafetyStop, match="over temperature"):
+        _hold(bench, 10)
+    assert bench.supervisor.tripped and not bench.rig.outputs.delivering()
+
+
+def test_velocity_violation_trips(bench: Bench) -> None:
+    with pytest.raises(SafetyStop, match=r"velocity-limit|joint-limit"):
+        for _ in range(2000):
+            bench.supervisor.command_torque(8.0)
+    kinds = {e.kind for e in bench.supervisor.events}
+    _assert_safe(bench, "velocity-limit" if "velocity-limit" in kinds else "joint-limit")
+
+
+def test_motor_zeroes_its_torque_when_commands_stop(bench: Bench) -> None:
+    bench.devices.exo.command_torque(2.0)
+    assert bench.rig.motor.motor_torque_nm() == pytest.approx(2.0, abs=0.01)
+    bench.rig.body.time_s += 0.15  # 150 ms without a command
+    assert bench.rig.motor.motor_torque_nm() == 0.0
+
+
+def _trace(protocol: Protocol) -> list[float]:
+    with SimulatedRig(protocol, "S03") as rig:
+        devices = open_devices(protocol, rig)
+        sup = Supervisor(
+            protocol.safety,
+            devices.exo,
+            devices.stimulator,
+            "rehastim2",
+            devices.clock,
+            protocol.control.loop_period_s,
+            protocol.rig.stimulator.channels,
+            protocol.rig.stimulator.current_a,
+        )
+        st = sup.arm(40.0)
+        out = []
+        for k in range(800):
+            if k % 25 == 0:
+                sup.set_pulse_widths({"biceps": 35e-6 if k > 200 else 0.0, "triceps": 0.0})
+            st = sup.command_torque(
+                max(-8.0, min(8.0, 25.0 * (-0.5 - st.theta_rad) - 1.5 * st.theta_dot_rad_s))
+            )
+            out += [st.theta_rad, st.theta_dot_rad_s, st.tau_exo_nm, rig.body.theta_rad]
+        sup.release()
+        devices.close()
+        return out
+
+
+def test_two_lockstep_runs_are_bit_identical(protocol: Protocol) -> None:
+    assert _trace(protocol) == _trace(protocol)
+
+
+SIGINT_SCRIPT = textwrap.dedent("""
+    import json, os, signal, sys
+    from fesexo.protocol import load_protocol
+    from fesexo.hardware.sim.rig import SimulatedRig
+    from fesexo.hardware.connect import open_devices
+    from fesexo.safety import Supervisor, Interrupted
+    p = load_protocol()
+    with SimulatedRig(p, "S04") as rig:
+        d = open_devices(p, rig)
+        sup = Supervisor(p.safety, d.exo, d.stimulator, "rehastim2", d.clock, p.control.loop_period_s,
+                         p.rig.stimulator.channels, p.rig.stimulator.current_a)
+        st = sup.arm(40.0)
+        with sup.signals():
+            try:
+                for k in range(5000):
+                    if k % 25 == 0:
+                        sup.set_pulse_widths({"biceps": 30e-6, "triceps": 0.0})
+                    if k == 300:
+                        os.kill(os.getpid(), signal.SIGINT)
+                    st = sup.command_torque(max(-8.0, min(8.0, 30.0 * (-0.6 - st.theta_rad))))
+            except Interrupted as exc:
+                print(json.dumps({"delivering": rig.outputs.delivering(), "motor_enabled": rig.motor.enabled,
+                                  "kinds": [e.kind for e in sup.events], "step": k}))
+                sys.exit(exc.exit_code)
+    sys.exit(0)
+""")
+
+
+def test_sigint_during_stimulation_reaches_the_safe_state() -> None:
+    done = subprocess.run(
+        [sys.executable, "-c", SIGINT_SCRIPT], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 130, done.stderr
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["delivering"] is False and report["motor_enabled"] is False
+    assert "signal" in report["kinds"]
+    assert report["step"] <= 301  # within one control period of the signal
