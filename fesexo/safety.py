@@ -19,9 +19,10 @@ from types import FrameType
 
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import DeviceError, SafetyStop
+from fesexo.hardware.connect import Devices
 from fesexo.hardware.exo_can import ExoDrive, JointState
 from fesexo.hardware.stimulator import Stimulator
-from fesexo.protocol import Safety
+from fesexo.protocol import Protocol, Safety
 
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
@@ -266,3 +267,24 @@ class Supervisor:
         finally:
             for sig, old in previous.items():
                 signal.signal(sig, old)
+
+
+def supervise(
+    protocol: Protocol,
+    devices: Devices,
+    current_a: dict[str, float] | None = None,
+    pw_max_s: dict[str, float] | None = None,
+) -> Supervisor:
+    """The supervisor for a protocol's rig, with its channels, currents and loop period."""
+    st = protocol.rig.stimulator
+    return Supervisor(
+        protocol.safety,
+        devices.exo,
+        devices.stimulator,
+        st.kind,
+        devices.clock,
+        protocol.control.loop_period_s,
+        st.channels,
+        st.current_a if current_a is None else current_a,
+        pw_max_s,
+    )

@@ -16,7 +16,7 @@ from fesexo.devices import STIMULATOR_MODELS
 from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.protocol import load_protocol
-from fesexo.safety import Supervisor
+from fesexo.safety import supervise
 
 app = typer.Typer(help="Check the rig the protocol names, or serve the simulated rig.", no_args_is_help=True)
 
@@ -46,16 +46,7 @@ def check(
         devices = open_devices(protocol, sim)
         stack.callback(devices.close)
         st = protocol.rig.stimulator
-        sup = Supervisor(
-            protocol.safety,
-            devices.exo,
-            devices.stimulator,
-            st.kind,
-            devices.clock,
-            protocol.control.loop_period_s,
-            st.channels,
-            st.current_a,
-        )
+        sup = supervise(protocol, devices)
         paced = sim is None or realtime
         with sup.signals():
             state = sup.arm(protocol.stimulation.frequency_hz)

@@ -17,7 +17,7 @@ from fesexo.hardware.connect import Devices, open_devices
 from fesexo.hardware.cubemars import MotorFault
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.protocol import Protocol
-from fesexo.safety import Supervisor
+from fesexo.safety import Supervisor, supervise
 
 
 @dataclass
@@ -31,16 +31,7 @@ class Bench:
 def bench(protocol: Protocol) -> Iterator[Bench]:
     with SimulatedRig(protocol, "S01") as rig:
         devices = open_devices(protocol, rig)
-        sup = Supervisor(
-            protocol.safety,
-            devices.exo,
-            devices.stimulator,
-            "rehastim2",
-            devices.clock,
-            protocol.control.loop_period_s,
-            protocol.rig.stimulator.channels,
-            protocol.rig.stimulator.current_a,
-        )
+        sup = supervise(protocol, devices)
         sup.arm(protocol.stimulation.frequency_hz)
         try:
             yield Bench(rig, devices, sup)
@@ -115,16 +106,7 @@ def test_nan_command_trips(bench: Bench) -> None:
 def test_current_above_limit_is_refused_at_arming(protocol: Protocol) -> None:
     with SimulatedRig(protocol, "S02") as rig:
         devices = open_devices(protocol, rig)
-        sup = Supervisor(
-            protocol.safety,
-            devices.exo,
-            devices.stimulator,
-            "rehastim2",
-            devices.clock,
-            protocol.control.loop_period_s,
-            protocol.rig.stimulator.channels,
-            {"biceps": 0.090, "triceps": 0.060},
-        )
+        sup = supervise(protocol, devices, current_a={"biceps": 0.090, "triceps": 0.060})
         with pytest.raises(SafetyStop, match="current-limit"):
             sup.arm(40.0)
         assert not rig.motor.enabled
@@ -202,16 +184,7 @@ def test_motor_zeroes_its_torque_when_commands_stop(bench: Bench) -> None:
 def _trace(protocol: Protocol) -> list[float]:
     with SimulatedRig(protocol, "S03") as rig:
         devices = open_devices(protocol, rig)
-        sup = Supervisor(
-            protocol.safety,
-            devices.exo,
-            devices.stimulator,
-            "rehastim2",
-            devices.clock,
-            protocol.control.loop_period_s,
-            protocol.rig.stimulator.channels,
-            protocol.rig.stimulator.current_a,
-        )
+        sup = supervise(protocol, devices)
         st = sup.arm(40.0)
         out = []
         for k in range(800):
@@ -235,12 +208,11 @@ SIGINT_SCRIPT = textwrap.dedent("""
     from fesexo.protocol import load_protocol
     from fesexo.hardware.sim.rig import SimulatedRig
     from fesexo.hardware.connect import open_devices
-    from fesexo.safety import Supervisor, Interrupted
+    from fesexo.safety import Interrupted, supervise
     p = load_protocol()
     with SimulatedRig(p, "S04") as rig:
         d = open_devices(p, rig)
-        sup = Supervisor(p.safety, d.exo, d.stimulator, "rehastim2", d.clock, p.control.loop_period_s,
-                         p.rig.stimulator.channels, p.rig.stimulator.current_a)
+        sup = supervise(p, d)
         st = sup.arm(40.0)
         with sup.signals():
             try:

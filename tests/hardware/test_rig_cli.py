@@ -50,3 +50,11 @@ def test_rig_serve_exposes_a_stimulator_port_another_process_can_use() -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_rig_check_on_the_wall_clock() -> None:
+    start = time.monotonic()
+    result = CliRunner().invoke(app, ["rig", "check", "--subject", "S03", "--realtime"])
+    assert result.exit_code == 0, result.output
+    assert time.monotonic() - start >= 1.0  # the 1 s hold really took a second
+    assert result.output.count("acknowledged") == 2
