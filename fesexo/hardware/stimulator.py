@@ -8,6 +8,7 @@ the device's integer µs and its 2 mA current steps.
 
 from __future__ import annotations
 
+import select
 import time
 from collections.abc import Callable
 from typing import Protocol as Interface
@@ -102,10 +103,20 @@ class RehaStim2:
             ) from exc
         self._last_sent = self.clock()
 
+    def _read(self, timeout_s: float) -> bytes:
+        """Bytes that have arrived, waiting up to timeout_s for the first one (no busy polling)."""
+        port = self.port
+        waiting = port.in_waiting
+        if waiting or timeout_s <= 0.0:
+            return bytes(port.read(waiting)) if waiting else b""
+        select.select([port.fileno()], [], [], timeout_s)  # wakes as soon as a byte arrives
+        waiting = port.in_waiting
+        return bytes(port.read(waiting)) if waiting else b""
+
     def _receive(self, timeout_s: float) -> sm.Message | None:
         deadline = time.monotonic() + timeout_s
         while True:
-            for frame in self._reader.feed(self.port.read(4096)):
+            for frame in self._reader.feed(self._read(max(deadline - time.monotonic(), 0.0))):
                 try:
                     _, msg = sm.decode(frame)
                 except ProtocolError:
@@ -119,7 +130,6 @@ class RehaStim2:
                 return msg
             if time.monotonic() >= deadline:
                 return None
-            time.sleep(0.0002)
 
     def _await_ack(self, command: sm.Command) -> None:
         deadline = time.monotonic() + self.ack_timeout_s

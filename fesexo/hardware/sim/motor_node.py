@@ -3,12 +3,15 @@
 It answers every frame like the real drive: motor mode on/off, set zero, MIT set-points with
 the impedance law τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, replies with position, velocity,
 torque, temperature and error code, and zeroes its torque by itself when commands stop for
-100 ms. In lockstep each set-point advances the body by one control period.
+100 ms. In lockstep each set-point advances the body by one control period, and the node
+answers inside the sender's ``send`` call (its inbox on the virtual channel is synchronous), so
+no thread hand-off sits between command and reply; in real time a thread serves the bus.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -60,14 +63,23 @@ class SimulatedMotorNode:
         self.frames_rejected = 0
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name=f"sim-motor-{motor_id}", daemon=True)
+        self._thread: threading.Thread | None = None
+        if lockstep:
+            inbox = _SynchronousInbox(self._on_frame)
+            bus = self._bus
+            bus.channel[bus.channel.index(bus.queue)] = inbox  # type: ignore[attr-defined]
+            bus.queue = inbox  # type: ignore[attr-defined]
+        else:
+            self._thread = threading.Thread(target=self._serve, name=f"sim-motor-{motor_id}", daemon=True)
 
     def start(self) -> None:
-        self._thread.start()
+        if self._thread is not None:
+            self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
         self._bus.shutdown()
 
     def motor_torque_nm(self) -> float:
@@ -107,26 +119,40 @@ class SimulatedMotorNode:
     def _serve(self) -> None:
         while not self._stop.is_set():
             msg = self._bus.recv(timeout=0.05)
-            if msg is None or msg.arbitration_id != self.motor_id:
-                continue
-            with self.lock:
-                try:
-                    frame = cubemars.decode_command(bytes(msg.data), self.model)
-                except ProtocolError:
-                    self.frames_rejected += 1
-                    continue
-                if frame is Special.ENTER:
-                    self.enabled = True
-                    self.last_command_s = self.body.time_s
-                    self.setpoint = MotorCommand()
-                elif frame is Special.EXIT:
-                    self.enabled = False
-                    self.setpoint = MotorCommand()
-                elif frame is Special.ZERO:
-                    self.zero_offset_rad = self.body.theta_rad
-                elif isinstance(frame, MotorCommand):
-                    self.setpoint = frame
-                    self.last_command_s = self.body.time_s
-                    if self.lockstep:
-                        self.advance()
-                self._reply()
+            if msg is not None:
+                self._on_frame(msg)
+
+    def _on_frame(self, msg: can.Message) -> None:
+        if msg.arbitration_id != self.motor_id:
+            return
+        with self.lock:
+            try:
+                frame = cubemars.decode_command(bytes(msg.data), self.model)
+            except ProtocolError:
+                self.frames_rejected += 1
+                return
+            if frame is Special.ENTER:
+                self.enabled = True
+                self.last_command_s = self.body.time_s
+                self.setpoint = MotorCommand()
+            elif frame is Special.EXIT:
+                self.enabled = False
+                self.setpoint = MotorCommand()
+            elif frame is Special.ZERO:
+                self.zero_offset_rad = self.body.theta_rad
+            elif isinstance(frame, MotorCommand):
+                self.setpoint = frame
+                self.last_command_s = self.body.time_s
+                if self.lockstep:
+                    self.advance()
+            self._reply()
+
+
+class _SynchronousInbox:
+    """Stands in for the node's receive queue on the virtual channel: handles frames as they are put."""
+
+    def __init__(self, handler: Callable[[can.Message], None]) -> None:
+        self._handler = handler
+
+    def put(self, msg: can.Message, block: bool = True, timeout: float | None = None) -> None:
+        self._handler(msg)
