@@ -9,7 +9,7 @@ from dataclasses import dataclass, replace
 from fesexo.errors import ConfigError
 from fesexo.hardware.exo_can import ExoDrive
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.hardware.stimulator import RehaStim2, Stimulator
+from fesexo.hardware.stimulator import UECU, RehaStim2, Stimulator
 from fesexo.protocol import Protocol
 
 LOCKSTEP_TIMEOUT_S = 0.5
@@ -47,13 +47,12 @@ def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices
             # that never comes is still caught, after LOCKSTEP_TIMEOUT_S of wall time.
             reply_timeout_s = max(reply_timeout_s, LOCKSTEP_TIMEOUT_S)
             ack_timeout_s = max(ack_timeout_s, LOCKSTEP_TIMEOUT_S)
-    if rig.stimulator.kind != "rehastim2":
-        raise ConfigError(
-            f"no driver for stimulator kind {rig.stimulator.kind!r} yet",
-            hint='use rig.stimulator.kind = "rehastim2"',
-        )
     exo = ExoDrive(exo_rig, reply_timeout_s)
-    stim = RehaStim2(port, rig.stimulator.baudrate, ack_timeout_s, clock=clock)
+    stim: Stimulator
+    if rig.stimulator.kind == "uecu":
+        stim = UECU(port, rig.stimulator.baudrate, ack_timeout_s, clock=clock)
+    else:
+        stim = RehaStim2(port, rig.stimulator.baudrate, ack_timeout_s, clock=clock)
     exo.open()
     try:
         stim.open()

@@ -2,8 +2,9 @@
 
 RehaStim2: init handshake, channel-list mode at the protocol's frequency, per-channel pulse
 width and current, keep-alive well inside the device's 1200 ms watchdog, acknowledgement
-timeout, stop. Pulse widths arrive in seconds and currents in amperes; the driver converts to
-the device's integer µs and its 2 mA current steps.
+timeout, stop. UECU: channel setup, a schedule at the stimulation frequency with one event per
+channel, change-event for pulse widths, sync to start, halt to stop. Pulse widths arrive in
+seconds and currents in amperes; drivers convert to each device's integer µs and mA steps.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import serial
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import DeviceError, ProtocolError
 from fesexo.hardware import sciencemode2 as sm
+from fesexo.hardware import uecu
 
 KEEPALIVE_S = 0.4  # host keep-alive period (device watchdog: 1.2 s; METHOD.md asks ≤ 0.8 s)
 
@@ -40,6 +42,61 @@ class Stimulator(Interface):
     def close(self) -> None: ...
 
 
+class SerialLink:
+    """A serial port opened by name, with waiting reads that wake as soon as bytes arrive."""
+
+    def __init__(
+        self, port: str, baudrate: int, parity: str, serial_port: serial.Serial | None = None
+    ) -> None:
+        self.port_name = port
+        self.baudrate = baudrate
+        self.parity = parity
+        self._port = serial_port
+
+    def open(self, what: str) -> None:
+        if self._port is None:
+            try:
+                self._port = serial.Serial(
+                    self.port_name,
+                    self.baudrate,
+                    bytesize=serial.EIGHTBITS,
+                    parity=self.parity,
+                    stopbits=serial.STOPBITS_ONE,
+                    timeout=0,
+                )
+            except (serial.SerialException, OSError, ValueError) as exc:
+                raise DeviceError(
+                    f"cannot open stimulator port {self.port_name}: {exc}",
+                    hint=f"check rig.stimulator.port and that the {what} is on and connected",
+                ) from exc
+
+    @property
+    def port(self) -> serial.Serial:
+        if self._port is None:
+            raise DeviceError("stimulator is not open", hint="call open() first")
+        return self._port
+
+    def write(self, frame: bytes) -> None:
+        try:
+            self.port.write(frame)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceError(f"stimulator write failed: {exc}", hint="check the stimulator's cable") from exc
+
+    def read(self, timeout_s: float) -> bytes:
+        """Bytes that have arrived, waiting up to timeout_s for the first one (no busy polling)."""
+        port = self.port
+        waiting = port.in_waiting
+        if not waiting and timeout_s > 0.0:
+            select.select([port.fileno()], [], [], timeout_s)
+            waiting = port.in_waiting
+        return bytes(port.read(waiting)) if waiting else b""
+
+    def close(self) -> None:
+        if self._port is not None:
+            self._port.close()
+            self._port = None
+
+
 class RehaStim2:
     """Hasomed RehaStim 2 in ScienceMode 2 (460800 baud, 8E1)."""
 
@@ -54,12 +111,10 @@ class RehaStim2:
         handshake_timeout_s: float = 1.5,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.port_name = port
+        self.link = SerialLink(port, baudrate, serial.PARITY_EVEN, serial_port)
         self.clock = clock  # the rig's clock: wall time, or simulated time in lockstep
-        self.baudrate = baudrate
         self.ack_timeout_s = ack_timeout_s
         self.handshake_timeout_s = handshake_timeout_s
-        self._port = serial_port
         self._reader = sm.FrameReader()
         self._packet = 0
         self._last_sent = 0.0
@@ -67,56 +122,20 @@ class RehaStim2:
         self.current_a: dict[str, float] = {}
         self.running = False
 
-    # ------------------------------------------------------------------ wire
     def open(self) -> None:
-        if self._port is None:
-            try:
-                self._port = serial.Serial(
-                    self.port_name,
-                    self.baudrate,
-                    bytesize=serial.EIGHTBITS,
-                    parity=serial.PARITY_EVEN,
-                    stopbits=serial.STOPBITS_ONE,
-                    timeout=0,
-                )
-            except (serial.SerialException, OSError, ValueError) as exc:
-                raise DeviceError(
-                    f"cannot open stimulator port {self.port_name}: {exc}",
-                    hint="check rig.stimulator.port and that the RehaStim 2 is on and connected",
-                ) from exc
+        self.link.open("RehaStim 2")
         self._handshake()
-
-    @property
-    def port(self) -> serial.Serial:
-        if self._port is None:
-            raise DeviceError("stimulator is not open", hint="call open() first")
-        return self._port
 
     def _send(self, msg: sm.Message) -> None:
         frame = sm.encode(self._packet, msg)
         self._packet = (self._packet + 1) & 0xFF
-        try:
-            self.port.write(frame)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceError(
-                f"stimulator write failed: {exc}", hint="check the stimulator's USB cable"
-            ) from exc
+        self.link.write(frame)
         self._last_sent = self.clock()
-
-    def _read(self, timeout_s: float) -> bytes:
-        """Bytes that have arrived, waiting up to timeout_s for the first one (no busy polling)."""
-        port = self.port
-        waiting = port.in_waiting
-        if waiting or timeout_s <= 0.0:
-            return bytes(port.read(waiting)) if waiting else b""
-        select.select([port.fileno()], [], [], timeout_s)  # wakes as soon as a byte arrives
-        waiting = port.in_waiting
-        return bytes(port.read(waiting)) if waiting else b""
 
     def _receive(self, timeout_s: float) -> sm.Message | None:
         deadline = time.monotonic() + timeout_s
         while True:
-            for frame in self._reader.feed(self._read(max(deadline - time.monotonic(), 0.0))):
+            for frame in self._reader.feed(self.link.read(max(deadline - time.monotonic(), 0.0))):
                 try:
                     _, msg = sm.decode(frame)
                 except ProtocolError:
@@ -204,6 +223,126 @@ class RehaStim2:
         self._await_ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK)
 
     def close(self) -> None:
-        if self._port is not None:
-            self._port.close()
-            self._port = None
+        self.link.close()
+
+
+UECU_SYNC = 0xAA
+UECU_INTERPHASE_DELAY_US = 10
+
+
+class UECU:
+    """Case Western UECU surface stimulator (9600 baud, 8N1): one schedule, one event per channel."""
+
+    device = STIMULATOR_MODELS["uecu"]
+
+    def __init__(
+        self,
+        port: str,
+        baudrate: int,
+        ack_timeout_s: float,
+        serial_port: serial.Serial | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.link = SerialLink(port, baudrate, serial.PARITY_NONE, serial_port)
+        self.clock = clock
+        self.ack_timeout_s = ack_timeout_s
+        self._buf = bytearray()
+        self._last_sent = 0.0
+        self.channels: dict[str, int] = {}
+        self.current_a: dict[str, float] = {}
+        self.events: dict[str, int] = {}
+        self.schedule_id: int | None = None
+        self.running = False
+
+    def open(self) -> None:
+        self.link.open("UECU")
+        self._request(uecu.Halt(0))  # a known state: nothing scheduled, nothing stimulating
+
+    def _replies(self, timeout_s: float) -> uecu.Reply | None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._buf += self.link.read(max(deadline - time.monotonic(), 0.0))
+            start = self._buf.find(uecu.REPLY_PREFIX)
+            if start > 0:
+                del self._buf[:start]
+            if start >= 0:
+                length = uecu.reply_frame_length(bytes(self._buf[:4]))
+                if length is not None and len(self._buf) >= length:
+                    frame = bytes(self._buf[:length])
+                    del self._buf[:length]
+                    try:
+                        return uecu.decode_reply(frame)
+                    except ProtocolError:
+                        del self._buf[:1]  # resynchronise on the next prefix
+                        continue
+            elif len(self._buf) > 2:
+                del self._buf[:-2]  # keep a possible partial prefix
+            if time.monotonic() >= deadline:
+                return None
+
+    def _request(self, msg: uecu.HostMessage) -> uecu.Reply:
+        self.link.write(uecu.encode_host(msg))
+        self._last_sent = self.clock()
+        kind = uecu.encode_host(msg)[2]
+        deadline = time.monotonic() + self.ack_timeout_s
+        while True:
+            reply = self._replies(max(deadline - time.monotonic(), 0.0))
+            if reply is None:
+                raise DeviceError(
+                    f"UECU did not answer {type(msg).__name__} within {self.ack_timeout_s * 1e3:.0f} ms",
+                    hint="check the UECU's serial link and power",
+                )
+            if int(reply.type) == kind:
+                if reply.status != 0:
+                    raise DeviceError(
+                        f"UECU refused {type(msg).__name__} (status {reply.status})",
+                        hint="check pulse width and amplitude against the channel limits",
+                    )
+                return reply
+
+    def _amplitude_ma(self, muscle: str) -> int:
+        return round(self.current_a[muscle] * 1e3)
+
+    def _pw_us(self, pw_s: float) -> int:
+        return min(round(pw_s * 1e6), round(self.device.pulse_width_max_s * 1e6))
+
+    def configure(self, channels: dict[str, int], current_a: dict[str, float], frequency_hz: float) -> None:
+        self.channels, self.current_a = dict(channels), dict(current_a)
+        pw_limit = round(self.device.pulse_width_max_s * 1e6)
+        for muscle, ch in channels.items():
+            self._request(
+                uecu.ChannelSetup(ch - 1, self._amplitude_ma(muscle), pw_limit, UECU_INTERPHASE_DELAY_US)
+            )
+        reply = self._request(uecu.CreateSchedule(UECU_SYNC, round(1000.0 / frequency_hz)))
+        self.schedule_id = reply.data[1] if len(reply.data) > 1 else 1
+        for i, (muscle, ch) in enumerate(sorted(channels.items(), key=lambda kv: kv[1])):
+            reply = self._request(
+                uecu.CreateEvent(self.schedule_id, 2 * i, 0, ch - 1, 0, self._amplitude_ma(muscle))
+            )
+            self.events[muscle] = reply.data[1] if len(reply.data) > 1 else i + 1
+        self._request(uecu.Sync(UECU_SYNC))
+
+    def set_pulse_widths(self, pw_s: dict[str, float]) -> None:
+        for muscle, event in self.events.items():
+            self._request(
+                uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
+            )
+        self.running = True
+
+    def single_pulse(self, muscle: str, pw_s: float) -> None:
+        """The schedule latches a change at its next tick: set, then clear, gives one pulse."""
+        event = self.events[muscle]
+        self._request(uecu.ChangeEventParams(event, self._pw_us(pw_s), self._amplitude_ma(muscle)))
+        self._request(uecu.ChangeEventParams(event, 0, self._amplitude_ma(muscle)))
+
+    def keep_alive(self) -> None:
+        """The UECU has no host watchdog; re-sending the sync keeps the link checked."""
+        if self.clock() - self._last_sent >= KEEPALIVE_S:
+            self._request(uecu.Sync(UECU_SYNC))
+
+    def stop(self) -> None:
+        self.running = False
+        self._request(uecu.Halt(0))
+
+    def close(self) -> None:
+        self.link.close()

@@ -174,6 +174,22 @@ def test_velocity_violation_trips(bench: Bench) -> None:
     _assert_safe(bench, "velocity-limit" if "velocity-limit" in kinds else "joint-limit")
 
 
+def test_frozen_encoder_trips(bench: Bench) -> None:
+    _hold(bench, 50)
+    bench.rig.motor.faults.freeze = True
+    with pytest.raises(SafetyStop, match="stale-encoder"):
+        _hold(bench, 50)
+    _assert_safe(bench, "stale-encoder")
+
+
+def test_impossible_encoder_jump_trips(bench: Bench) -> None:
+    _hold(bench, 50)
+    bench.rig.motor.faults.jump_rad = 0.2
+    with pytest.raises(SafetyStop, match="encoder-jump"):
+        _hold(bench, 5)
+    _assert_safe(bench, "encoder-jump")
+
+
 def test_motor_zeroes_its_torque_when_commands_stop(bench: Bench) -> None:
     bench.devices.exo.command_torque(2.0)
     assert bench.rig.motor.motor_torque_nm() == pytest.approx(2.0, abs=0.01)
@@ -203,7 +219,7 @@ def test_two_lockstep_runs_are_bit_identical(protocol: Protocol) -> None:
     assert _trace(protocol) == _trace(protocol)
 
 
-SIGINT_SCRIPT = textwrap.dedent("""
+SIGNAL_SCRIPT = textwrap.dedent("""
     import json, os, signal, sys
     from fesexo.protocol import load_protocol
     from fesexo.hardware.sim.rig import SimulatedRig
@@ -220,7 +236,7 @@ SIGINT_SCRIPT = textwrap.dedent("""
                     if k % 25 == 0:
                         sup.set_pulse_widths({"biceps": 30e-6, "triceps": 0.0})
                     if k == 300:
-                        os.kill(os.getpid(), signal.SIGINT)
+                        os.kill(os.getpid(), getattr(signal, sys.argv[1]))
                     st = sup.command_torque(max(-8.0, min(8.0, 30.0 * (-0.6 - st.theta_rad))))
             except Interrupted as exc:
                 print(json.dumps({"delivering": rig.outputs.delivering(), "motor_enabled": rig.motor.enabled,
@@ -230,11 +246,12 @@ SIGINT_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_sigint_during_stimulation_reaches_the_safe_state() -> None:
+@pytest.mark.parametrize(("name", "code"), [("SIGINT", 130), ("SIGTERM", 143)])
+def test_signal_during_stimulation_reaches_the_safe_state(name: str, code: int) -> None:
     done = subprocess.run(
-        [sys.executable, "-c", SIGINT_SCRIPT], capture_output=True, text=True, timeout=120, check=False
+        [sys.executable, "-c", SIGNAL_SCRIPT, name], capture_output=True, text=True, timeout=120, check=False
     )
-    assert done.returncode == 130, done.stderr
+    assert done.returncode == code, done.stderr
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["delivering"] is False and report["motor_enabled"] is False
     assert "signal" in report["kinds"]

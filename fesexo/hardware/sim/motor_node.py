@@ -19,7 +19,7 @@ import can
 from fesexo.errors import ProtocolError
 from fesexo.hardware import cubemars
 from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply, Special
-from fesexo.hardware.sim.body import Body
+from fesexo.hardware.sim.body import Body, SensorReading
 from fesexo.hardware.sim.stimulator import StimulationOutputs
 
 COMMAND_TIMEOUT_S = 0.1
@@ -32,6 +32,8 @@ class MotorFaults:
 
     drop_replies: int = 0  # swallow this many replies
     error_code: MotorFault = MotorFault.NONE  # report this error from now on
+    freeze: bool = False  # the encoder reading stops changing
+    jump_rad: float = 0.0  # the next reading is off by this much (an impossible jump)
     log: list[str] = field(default_factory=list)
 
 
@@ -61,6 +63,7 @@ class SimulatedMotorNode:
         self.setpoint = MotorCommand()
         self.last_command_s = 0.0
         self.frames_rejected = 0
+        self._frozen: SensorReading | None = None
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -105,6 +108,14 @@ class SimulatedMotorNode:
             self.faults.drop_replies -= 1
             return
         reading = self.body.sense()
+        if self.faults.freeze and self._frozen is not None:
+            reading = self._frozen
+        self._frozen = reading
+        if self.faults.jump_rad:
+            reading = SensorReading(
+                reading.theta_rad + self.faults.jump_rad, reading.theta_dot_rad_s, reading.tau_exo_nm
+            )
+            self.faults.jump_rad = 0.0
         reply = MotorReply(
             self.motor_id,
             reading.theta_rad - self.zero_offset_rad,

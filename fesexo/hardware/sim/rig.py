@@ -22,7 +22,7 @@ from fesexo.dynamics import JointStops
 from fesexo.errors import ConfigError
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
-from fesexo.hardware.sim.stimulator import SimulatedRehaStim2, StimulationOutputs
+from fesexo.hardware.sim.stimulator import PtyDevice, SimulatedRehaStim2, SimulatedUECU, StimulationOutputs
 from fesexo.hardware.sim.subject import VirtualSubject, draw_subject
 from fesexo.protocol import Protocol
 
@@ -43,11 +43,6 @@ class SimulatedRig:
     ) -> None:
         if clock not in CLOCKS:
             raise ConfigError(f"unknown clock {clock!r}", hint=f"use one of {', '.join(CLOCKS)}")
-        if protocol.rig.stimulator.kind != "rehastim2":
-            raise ConfigError(
-                f"the simulated rig has no {protocol.rig.stimulator.kind} stimulator yet",
-                hint='set rig.stimulator.kind = "rehastim2" for the simulated rig',
-            )
         self.protocol = protocol
         self.clock_mode = clock
         self.subject: VirtualSubject = draw_subject(subject_id, protocol.rig.cohort_seed)
@@ -74,9 +69,13 @@ class SimulatedRig:
             self.lock,
             lockstep=clock == "lockstep",
         )
-        self.stimulator = SimulatedRehaStim2(
-            self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
-        )
+        self.stimulator: PtyDevice
+        if protocol.rig.stimulator.kind == "uecu":
+            self.stimulator = SimulatedUECU(self.outputs, self.now, self.lock)
+        else:
+            self.stimulator = SimulatedRehaStim2(
+                self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
+            )
         self._stop = threading.Event()
         self._stepper: threading.Thread | None = None
 

@@ -1,14 +1,17 @@
-"""A simulated Hasomed RehaStim 2 (ScienceMode 2) on a pty pair, stimulating the simulated body.
+"""Simulated stimulators on pty pairs, stimulating the simulated body: RehaStim 2 and UECU.
 
 The driver opens the pty's slave path like any serial port. The device sends Init every 500 ms
 until acknowledged, runs channel-list mode, enforces the real device's limits (pw 0 or
 20–500 µs, current 0–130 mA in 2 mA steps), acknowledges every command, reports stimulation
-errors, and stops stimulating when no valid packet has arrived for 1200 ms.
+errors, and stops stimulating when no valid packet has arrived for 1200 ms. The UECU sets up
+channels with amplitude and pulse-width limits, runs one schedule of stimulus events, refuses
+changes beyond the channel limits, and halts on command.
 """
 
 from __future__ import annotations
 
 import os
+import select
 import threading
 import time
 import tty
@@ -18,6 +21,7 @@ from dataclasses import dataclass, field
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ProtocolError
 from fesexo.hardware import sciencemode2 as sm
+from fesexo.hardware import uecu
 
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
@@ -40,6 +44,9 @@ class StimulationOutputs:
         self._pw_s.clear()
         self._current_a.clear()
         self._until_s.clear()
+
+    def pulse_width_s(self, channel: int) -> float:
+        return self._pw_s.get(channel, 0.0)
 
     def delivering(self) -> bool:
         return any(pw > 0 for pw in self._pw_s.values())
@@ -76,36 +83,23 @@ def open_pty() -> tuple[int, str]:
     return master, path
 
 
-class SimulatedRehaStim2:
-    """The far side of the serial line: a RehaStim 2 in ScienceMode 2."""
+class PtyDevice:
+    """A simulated serial device: a thread serving the master side of a raw pty."""
 
-    def __init__(
-        self,
-        outputs: StimulationOutputs,
-        clock: Callable[[], float],
-        lock: threading.Lock,
-        pulse_period_s: float = 0.025,
-    ) -> None:
+    name = "device"
+
+    def __init__(self, outputs: StimulationOutputs, clock: Callable[[], float], lock: threading.Lock) -> None:
         self.outputs = outputs
         self.clock = clock
         self.lock = lock
-        self.pulse_period_s = pulse_period_s
         self.faults = StimulatorFaults()
         self.master_fd, self.port = open_pty()
         self._slave_keepalive = os.open(
             self.port, os.O_RDWR | os.O_NOCTTY
         )  # keeps the pty up between clients
-        self.initialised = False
-        self.active_channels: tuple[int, ...] = ()
-        self.mode_ready = False
-        self.last_valid_s = clock()
-        self.watchdog_expired = 0
         self.frames_rejected = 0
-        self._packet = 0
-        self._last_init_s = -1e9
-        self._reader = sm.FrameReader()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="sim-rehastim2", daemon=True)
+        self._thread = threading.Thread(target=self._serve, name=f"sim-{self.name}", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
@@ -116,13 +110,61 @@ class SimulatedRehaStim2:
         os.close(self._slave_keepalive)
         os.close(self.master_fd)
 
+    def write(self, frame: bytes) -> None:
+        os.write(self.master_fd, frame)
+
+    def poll(self) -> None:
+        """Housekeeping on the device clock (called often, under the lock)."""
+
+    def on_bytes(self, data: bytes) -> None:
+        """Bytes from the host (called under the lock)."""
+        raise NotImplementedError
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            with self.lock:
+                self.poll()
+            ready, _, _ = select.select([self.master_fd], [], [], 0.005)
+            if not ready:
+                continue
+            try:
+                data = os.read(self.master_fd, 4096)
+            except OSError:
+                return
+            with self.lock:
+                self.on_bytes(data)
+
+
+class SimulatedRehaStim2(PtyDevice):
+    """The far side of the serial line: a RehaStim 2 in ScienceMode 2."""
+
+    name = "rehastim2"
+
+    def __init__(
+        self,
+        outputs: StimulationOutputs,
+        clock: Callable[[], float],
+        lock: threading.Lock,
+        pulse_period_s: float = 0.025,
+    ) -> None:
+        super().__init__(outputs, clock, lock)
+        self.pulse_period_s = pulse_period_s
+        self.initialised = False
+        self.active_channels: tuple[int, ...] = ()
+        self.mode_ready = False
+        self.last_valid_s = clock()
+        self.watchdog_expired = 0
+        self._packet = 0
+        self._last_init_s = -1e9
+        self._reader = sm.FrameReader()
+
     def _send(self, msg: sm.Message) -> None:
         frame = bytearray(sm.encode(self._packet, msg))
         self._packet = (self._packet + 1) & 0xFF
         if self.faults.garble_next > 0:
             self.faults.garble_next -= 1
             frame[2] ^= 0x01
-        os.write(self.master_fd, bytes(frame))
+        self.write(bytes(frame))
 
     def _ack(self, command: sm.Command, result: sm.AckResult) -> None:
         if self.faults.drop_acks > 0:
@@ -198,26 +240,124 @@ class SimulatedRehaStim2:
             self.mode_ready = False
             self.watchdog_expired += 1
 
-    def _serve(self) -> None:
-        import select
-
-        while not self._stop.is_set():
-            with self.lock:
-                self.poll()
-            ready, _, _ = select.select([self.master_fd], [], [], 0.005)
-            if not ready:
-                continue
+    def on_bytes(self, data: bytes) -> None:
+        for frame in self._reader.feed(data):
             try:
-                data = os.read(self.master_fd, 4096)
-            except OSError:
+                _, msg = sm.decode(frame)
+            except ProtocolError:
+                self.frames_rejected += 1
+                continue
+            self.last_valid_s = self.clock()
+            if not self.faults.silent:
+                self._handle(msg)
+
+
+UECU = STIMULATOR_MODELS["uecu"]
+UECU_OK, UECU_REFUSED, UECU_UNKNOWN = 0, 1, 2
+
+
+class SimulatedUECU(PtyDevice):
+    """The far side of the serial line: a Case Western UECU running one schedule of events."""
+
+    name = "uecu"
+
+    def __init__(self, outputs: StimulationOutputs, clock: Callable[[], float], lock: threading.Lock) -> None:
+        super().__init__(outputs, clock, lock)
+        self._buf = bytearray()
+        self.channel_limits: dict[int, tuple[int, int]] = {}  # wire channel -> (amp mA, pw µs)
+        self.schedules: dict[int, int] = {}  # id -> period ms
+        self.events: dict[int, list[int]] = {}  # id -> [schedule, channel, pw µs, amp mA]
+        self._pulse_started: dict[int, float] = {}
+        self.running = False
+
+    def _reply(self, kind: uecu.MessageType, *data: int) -> None:
+        if not self.faults.silent:
+            frame = bytearray(uecu.encode_reply(uecu.Reply(kind, bytes(data))))
+            if self.faults.garble_next > 0:
+                self.faults.garble_next -= 1
+                frame[-1] ^= 0xFF
+            self.write(bytes(frame))
+
+    def _deliver(self, event: list[int]) -> None:
+        schedule, channel, pw_us, amp_ma = event
+        period_s = self.schedules.get(schedule, 25) * 1e-3
+        now = self.clock()
+        if pw_us > 0:
+            self._pulse_started[channel] = now
+            self.outputs.set(channel + 1, pw_us * 1e-6, amp_ma * 1e-3)
+        elif now - self._pulse_started.get(channel, -1e9) < period_s:
+            # a change is latched at the schedule's next tick: the pulse already started is delivered
+            self.outputs.set(channel + 1, self.outputs.pulse_width_s(channel + 1), amp_ma * 1e-3,
+                             until_s=self._pulse_started[channel] + period_s)  # fmt: skip
+        else:
+            self.outputs.set(channel + 1, 0.0, 0.0)
+
+    def _handle(self, msg: uecu.HostMessage) -> None:
+        if isinstance(msg, uecu.Halt):
+            self.running = False
+            self.outputs.stop_all()
+            self.schedules.clear()
+            self.events.clear()
+            self._reply(uecu.MessageType.HALT, UECU_OK)
+        elif isinstance(msg, uecu.ChannelSetup):
+            ok = msg.amplitude_limit_ma <= UECU.current_max_a * 1e3 and msg.channel < UECU.channels
+            if ok:
+                self.channel_limits[msg.channel] = (msg.amplitude_limit_ma, msg.pulse_width_limit_us)
+            self._reply(uecu.MessageType.CHANNEL_SETUP, UECU_OK if ok else UECU_REFUSED)
+        elif isinstance(msg, uecu.CreateSchedule):
+            sid = len(self.schedules) + 1
+            self.schedules[sid] = max(msg.duration_ms, 1)
+            self._reply(uecu.MessageType.CREATE_SCHEDULE, UECU_OK, sid)
+        elif isinstance(msg, uecu.ChangeSchedule):
+            ok = msg.schedule_id in self.schedules
+            if ok:
+                self.schedules[msg.schedule_id] = max(msg.duration_ms, 1)
+            self._reply(uecu.MessageType.CHANGE_SCHEDULE, UECU_OK if ok else UECU_UNKNOWN)
+        elif isinstance(msg, uecu.CreateEvent):
+            if msg.schedule_id not in self.schedules or msg.channel not in self.channel_limits:
+                self._reply(uecu.MessageType.CREATE_EVENT, UECU_UNKNOWN)
+            elif not self._within(msg.channel, msg.pulse_width_us, msg.amplitude_ma):
+                self._reply(uecu.MessageType.CREATE_EVENT, UECU_REFUSED)
+            else:
+                eid = len(self.events) + 1
+                self.events[eid] = [msg.schedule_id, msg.channel, msg.pulse_width_us, msg.amplitude_ma]
+                self._reply(uecu.MessageType.CREATE_EVENT, UECU_OK, eid)
+        elif isinstance(msg, uecu.ChangeEventParams):
+            event = self.events.get(msg.event_id)
+            if event is None:
+                self._reply(uecu.MessageType.CHANGE_EVENT_PARAMS, UECU_UNKNOWN)
+            elif not self._within(event[1], msg.pulse_width_us, msg.amplitude_ma):
+                self._reply(uecu.MessageType.CHANGE_EVENT_PARAMS, UECU_REFUSED)
+            else:
+                event[2], event[3] = msg.pulse_width_us, msg.amplitude_ma
+                if self.running:
+                    self._deliver(event)
+                self._reply(uecu.MessageType.CHANGE_EVENT_PARAMS, UECU_OK)
+        elif isinstance(msg, uecu.Sync):
+            self.running = True
+            for event in self.events.values():
+                self._deliver(event)
+            self._reply(uecu.MessageType.SYNC, UECU_OK)
+
+    def _within(self, channel: int, pw_us: int, amp_ma: int) -> bool:
+        amp_limit, pw_limit = self.channel_limits[channel]
+        return pw_us <= pw_limit and amp_ma <= amp_limit
+
+    def on_bytes(self, data: bytes) -> None:
+        self._buf += data
+        while len(self._buf) >= 5:
+            if self._buf[0] != uecu.HOST_DEST or self._buf[1] != uecu.HOST_SRC:
+                del self._buf[:1]
+                continue
+            length = uecu.host_frame_length(bytes(self._buf[:4]))
+            if length is None or len(self._buf) < length:
                 return
-            with self.lock:
-                for frame in self._reader.feed(data):
-                    try:
-                        _, msg = sm.decode(frame)
-                    except ProtocolError:
-                        self.frames_rejected += 1
-                        continue
-                    self.last_valid_s = self.clock()
-                    if not self.faults.silent:
-                        self._handle(msg)
+            frame = bytes(self._buf[:length])
+            try:
+                msg = uecu.decode_host(frame)
+            except ProtocolError:
+                self.frames_rejected += 1
+                del self._buf[:1]
+                continue
+            del self._buf[:length]
+            self._handle(msg)
