@@ -47,6 +47,15 @@ def default_protocol_path() -> Path:
 
 
 @dataclass(frozen=True)
+class HoldGains:
+    """PID the exo uses to hold postures during calibration."""
+
+    kp: float
+    ki: float
+    kd: float
+
+
+@dataclass(frozen=True)
 class GravityCalibration:
     angles_rad: tuple[float, ...]
     move_s: float
@@ -58,7 +67,7 @@ class GravityCalibration:
 @dataclass(frozen=True)
 class RecruitmentCalibration:
     muscles: tuple[str, ...]
-    hold_angle_rad: float
+    hold_angle_rad: dict[str, float]
     pw_search_start_s: float
     pw_search_step_s: float
     pw_search_train_s: float
@@ -96,6 +105,7 @@ class TorqueMapCalibration:
 
 @dataclass(frozen=True)
 class Calibration:
+    hold: HoldGains
     gravity: GravityCalibration
     recruitment: RecruitmentCalibration
     torque_map: TorqueMapCalibration
@@ -410,8 +420,18 @@ def _check(cond: bool, file: Path, key: str, value: Any, allowed: str) -> None:
         )
 
 
+def _per_muscle_angles(s: _Section, lo_deg: float, hi_deg: float) -> dict[str, float]:
+    angles = {m: deg_to_rad(s.number(m, "deg", lo_deg, hi_deg)) for m in MUSCLES}
+    s.done()
+    return angles
+
+
 def _read_calibration(s: _Section, safety: Safety) -> Calibration:
     lo_deg, hi_deg = math.degrees(safety.soft_min_rad), math.degrees(safety.soft_max_rad)
+    h = s.section("hold")
+    hold = HoldGains(kp=h.positive("kp", "N·m/rad", 500), ki=h.number("ki", "N·m/(rad·s)", 0, 1e5),
+                     kd=h.number("kd", "N·m·s/rad", 0, 5))  # fmt: skip
+    h.done()
     g = s.section("gravity")
     gravity = GravityCalibration(
         angles_rad=tuple(deg_to_rad(a) for a in g.numbers("angles_deg", "deg", lo_deg, hi_deg, 3)),
@@ -425,7 +445,7 @@ def _read_calibration(s: _Section, safety: Safety) -> Calibration:
     r = s.section("recruitment")
     rec = RecruitmentCalibration(
         muscles=r.strings("muscles", MUSCLES),
-        hold_angle_rad=deg_to_rad(r.number("hold_angle_deg", "deg", lo_deg, hi_deg)),
+        hold_angle_rad=_per_muscle_angles(r.section("hold_angle_deg"), lo_deg, hi_deg),
         pw_search_start_s=us_to_s(r.number("pw_search_start_us", "µs", 0, 500)),
         pw_search_step_s=us_to_s(r.number("pw_search_step_us", "µs", 0.0, 20, lo_open=True)),
         pw_search_train_s=r.positive("pw_search_train_s", "s", 10),
@@ -483,7 +503,7 @@ def _read_calibration(s: _Section, safety: Safety) -> Calibration:
     )
     t.done()
     s.done()
-    return Calibration(gravity, rec, tmap)
+    return Calibration(hold, gravity, rec, tmap)
 
 
 def _read_schedule(s: _Section) -> Schedule:

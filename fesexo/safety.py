@@ -25,6 +25,8 @@ from fesexo.hardware.stimulator import Stimulator
 from fesexo.protocol import Protocol, Safety
 
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+STALE_VELOCITY_RAD_S = 0.05  # a reading that reports this much motion must change
+STALE_TORQUE_GAP_NM = 0.2  # ... as must one whose torque is this far from the command
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,7 @@ class Supervisor:
         self._pw_last = dict.fromkeys(channels, 0.0)
         self._last_state: JointState | None = None
         self._same_count = 0
+        self._last_command_nm = 0.0
 
     # ------------------------------------------------------------------ events
     def record(self, kind: str, detail: str) -> None:
@@ -155,6 +158,7 @@ class Supervisor:
             raise self.trip("torque-limit", f"exo torque {tau_exo_nm:.2f} N·m requested, limit {limit:g} N·m")
         tau = tau_exo_nm + self._soft_limit_torque()
         tau = min(max(tau, -limit), limit)
+        self._last_command_nm = tau
         try:
             state = self.exo.command_torque(tau)
         except DeviceError as exc:
@@ -192,13 +196,19 @@ class Supervisor:
                     "encoder-jump",
                     f"angle jumped {math.degrees(state.theta_rad - last.theta_rad):.1f}° in one period",
                 )
+            # A joint at rest can repeat its reading exactly; a frozen one repeats it while it reports
+            # motion or while the commanded torque moves away from the torque it reports.
             same = (state.theta_rad, state.theta_dot_rad_s, state.tau_exo_nm) == (
                 last.theta_rad,
                 last.theta_dot_rad_s,
                 last.tau_exo_nm,
             )
             self._same_count = self._same_count + 1 if same else 0
-            if self._same_count > s.encoder_stale_periods:
+            inconsistent = (
+                abs(state.theta_dot_rad_s) >= STALE_VELOCITY_RAD_S
+                or abs(self._last_command_nm - state.tau_exo_nm) >= STALE_TORQUE_GAP_NM
+            )
+            if self._same_count > s.encoder_stale_periods and inconsistent:
                 raise self.trip("stale-encoder", f"joint state frozen for {self._same_count} periods")
         self._last_state = state
 

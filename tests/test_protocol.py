@@ -62,9 +62,9 @@ BROKEN = [
     ("wrong type", "horizon = 25", 'horizon = "25"', "control.mpc.horizon"),
     (
         "angle out of range",
-        "hold_angle_deg = 0.0",
-        "hold_angle_deg = 95.0",
-        "calibration.recruitment.hold_angle_deg",
+        "triceps = -50.0",
+        "triceps = -95.0",
+        "calibration.recruitment.hold_angle_deg.triceps",
     ),
     ("negative gain", "kd = 1.75", "kd = -1.75", "control.pd.kd"),
     (

@@ -7,8 +7,10 @@ from typing import Annotated
 import typer
 
 from fesexo import __version__
+from fesexo.cli import calibrate as calibrate_cli
 from fesexo.cli import protocol as protocol_cli
 from fesexo.cli import rig as rig_cli
+from fesexo.cli import session as session_cli
 from fesexo.cli.ui import not_available, options
 
 app = typer.Typer(
@@ -36,10 +38,7 @@ def _root(
     options.debug = debug
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def calibrate() -> None:
-    """Calibrate a subject: gravity model, recruitment curves, max-torque map (not available yet)."""
-    not_available("calibrate", 4, "the calibration wizard")
+app.command("calibrate")(calibrate_cli.calibrate)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
@@ -60,17 +59,8 @@ def study() -> None:
     not_available("study", 6, "the unattended virtual study")
 
 
-session_app = typer.Typer(help="Inspect session files (not available yet).", no_args_is_help=True)
-
-
-@session_app.command("show", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def session_show() -> None:
-    """Summarize a subject's session file (not available yet)."""
-    not_available("session show", 4, "the session summary")
-
-
 app.add_typer(rig_cli.app, name="rig")
-app.add_typer(session_app, name="session")
+app.add_typer(session_cli.app, name="session")
 app.add_typer(protocol_cli.app, name="protocol")
 
 

@@ -40,8 +40,8 @@ def summary_table(p: Protocol) -> Table:
     r = cal.recruitment
     t.add_row(
         "recruitment",
-        f"{', '.join(r.muscles)} at {math.degrees(r.hold_angle_rad):.0f}°; "
-        f"{r.impulse_count} impulses of {r.impulse_s * 1e3:.0f} ms, {r.ramp_count} ramps "
+        ", ".join(f"{m} at {math.degrees(r.hold_angle_rad[m]):.0f}°" for m in r.muscles)
+        + f"; {r.impulse_count} impulses of {r.impulse_s * 1e3:.0f} ms, {r.ramp_count} ramps "
         f"{r.ramp_up_s:g} s up / {r.ramp_down_s:g} s down; low-pass {r.lowpass_cutoff_hz:g} Hz "
         f"order {r.lowpass_order}; pw search from {r.pw_search_start_s * 1e6:g} µs in "
         f"{r.pw_search_step_s * 1e6:g} µs steps",

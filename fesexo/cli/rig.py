@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 import time
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -13,10 +14,10 @@ from rich.table import Table
 
 from fesexo.cli.ui import console, guarded
 from fesexo.devices import STIMULATOR_MODELS
-from fesexo.hardware.connect import open_devices
+from fesexo.hardware.connect import Devices, open_devices
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.protocol import load_protocol
-from fesexo.safety import supervise
+from fesexo.protocol import Protocol, load_protocol
+from fesexo.safety import Supervisor, supervise
 
 app = typer.Typer(help="Check the rig the protocol names, or serve the simulated rig.", no_args_is_help=True)
 
@@ -24,6 +25,23 @@ ProtocolOpt = Annotated[
     Path | None, typer.Option("--protocol", help="Protocol TOML (default: the built-in study).")
 ]
 SubjectOpt = Annotated[str, typer.Option("--subject", help="Virtual subject id (simulated rig only).")]
+
+
+@contextmanager
+def connected_rig(
+    protocol: Protocol, subject: str, realtime: bool = False
+) -> Iterator[tuple[SimulatedRig | None, Devices, Supervisor]]:
+    """The protocol's rig (the simulated one with this virtual subject on a sim rig), its drivers
+    and their supervisor; everything is released on the way out."""
+    with ExitStack() as stack:
+        sim = None
+        if protocol.rig.kind == "sim":
+            sim = stack.enter_context(
+                SimulatedRig(protocol, subject, clock="realtime" if realtime else "lockstep")
+            )
+        devices = open_devices(protocol, sim)
+        stack.callback(devices.close)
+        yield sim, devices, supervise(protocol, devices)
 
 
 @app.command("check")
@@ -37,16 +55,8 @@ def check(
 ) -> None:
     """Connect, enable, hold the current angle for 1 s, one brief low stimulus per channel, release."""
     protocol = load_protocol(protocol_file)
-    with ExitStack() as stack:
-        sim = None
-        if protocol.rig.kind == "sim":
-            sim = stack.enter_context(
-                SimulatedRig(protocol, subject, clock="realtime" if realtime else "lockstep")
-            )
-        devices = open_devices(protocol, sim)
-        stack.callback(devices.close)
+    with connected_rig(protocol, subject, realtime) as (sim, _devices, sup):
         st = protocol.rig.stimulator
-        sup = supervise(protocol, devices)
         paced = sim is None or realtime
         with sup.signals():
             state = sup.arm(protocol.stimulation.frequency_hz)

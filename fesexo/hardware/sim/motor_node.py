@@ -11,6 +11,7 @@ no thread hand-off sits between command and reply; in real time a thread serves 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -124,8 +125,19 @@ class SimulatedMotorNode:
             30,
             self.faults.error_code,
         )
-        data = cubemars.encode_reply(reply, self.model)
-        self._bus.send(can.Message(arbitration_id=HOST_ID, data=data, is_extended_id=False))
+        msg = can.Message(
+            arbitration_id=HOST_ID,
+            data=cubemars.encode_reply(reply, self.model),
+            is_extended_id=False,
+            timestamp=time.time(),
+            channel=self.channel,
+            is_rx=True,
+        )
+        # deliver to every other node on the virtual channel, as VirtualBus.send does, minus its deepcopy
+        bus = self._bus
+        for inbox in bus.channel:  # type: ignore[attr-defined]
+            if inbox is not bus.queue:  # type: ignore[attr-defined]
+                inbox.put(msg)
 
     def _serve(self) -> None:
         while not self._stop.is_set():

@@ -1,0 +1,74 @@
+"""Calibration plots saved beside the session file (PNG), one per step."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from fesexo.calibration.gravity import GravityModel
+from fesexo.calibration.recruitment import SequenceAnalysis
+from fesexo.calibration.torque_map import TorqueMap
+
+
+def gravity_figure(path: Path, theta_rad: np.ndarray, tau_nm: np.ndarray, model: GravityModel) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    grid = np.linspace(theta_rad.min() - 0.1, theta_rad.max() + 0.1, 200)
+    ax.plot(np.degrees(theta_rad), tau_nm, "o", label="holds")
+    ax.plot(
+        np.degrees(grid),
+        model.predict(grid),
+        "-",
+        label=f"M = {model.gravity_gain_nm:.2f} N·m, θ_rest = {np.degrees(model.theta_rest_rad):.1f}°, "
+        f"R² = {model.r2:.4f}",
+    )
+    ax.set(xlabel="elbow angle (deg)", ylabel="holding torque (N·m)", title="Gravity model")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def recruitment_figure(path: Path, analyses: dict[str, SequenceAnalysis]) -> Path:
+    fig, axes = plt.subplots(1, len(analyses), figsize=(5 * len(analyses), 4), squeeze=False)
+    for ax, (muscle, a) in zip(axes[0], analyses.items(), strict=True):
+        c = a.curve
+        grid = np.linspace(c.pw_min_s, c.pw_max_s, 200)
+        scale = c.full_torque_nm()
+        ax.plot(a.ramp_pw_s * 1e6, a.ramp_raw_nm / scale, ".", ms=1, alpha=0.3, label="raw ramp torque")
+        ax.plot(a.ramp_pw_s * 1e6, a.ramp_static_nm / scale, ".", ms=1, alpha=0.3, label="deconvolved")
+        ax.plot(
+            grid * 1e6, c.predict(grid), "k-", label=f"sigmoid fit (T_p = {c.time_to_peak_s * 1e3:.0f} ms)"
+        )
+        ax.set(xlabel="pulse width (µs)", ylabel="activation", title=muscle, ylim=(-0.1, 1.2))
+        ax.legend(fontsize=8, markerscale=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def torque_map_figure(path: Path, maps: dict[str, TorqueMap]) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    grid = np.radians(np.linspace(-70, 25, 200))
+    for muscle, m in maps.items():
+        mean, std = m.predict(grid, return_std=True)
+        (line,) = ax.plot(np.degrees(grid), mean, label=muscle)
+        ax.fill_between(
+            np.degrees(grid), mean - 1.96 * std, mean + 1.96 * std, color=line.get_color(), alpha=0.2
+        )
+        ax.plot(np.degrees(m.theta_rad), m.max_torque_nm, "o", color=line.get_color(), ms=3)
+    ax.axhline(0.0, color="grey", lw=0.5)
+    ax.set(
+        xlabel="elbow angle (deg)", ylabel="max torque (N·m)", title="Max-torque map R(θ) (GPR, 95 % band)"
+    )
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,276 @@
+"""What calibration does on the rig: holds, pulse-width search, the recruitment sequence, the
+torque-map sweep. Procedures only measure; the estimators in this package turn measurements
+into models. Everything passes through the supervisor via the control loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from fesexo.control.hold import PositionHold, minimum_jerk
+from fesexo.hardware.exo_can import JointState
+from fesexo.loop import ControlLoop, PulseLaw, Recording
+from fesexo.protocol import GravityCalibration, Protocol, RecruitmentCalibration, TorqueMapCalibration
+from fesexo.safety import Supervisor
+
+Progress = Callable[[float], None]  # fraction of the procedure done, 0…1
+AskComfort = Callable[[str, float], bool]  # (muscle, pulse width s) -> the subject accepts it
+
+
+def _no_progress(_fraction: float) -> None:
+    return None
+
+
+class CalibrationRig:
+    """An armed rig holding postures with a PID; every segment is recorded."""
+
+    def __init__(self, protocol: Protocol, supervisor: Supervisor, paced: bool) -> None:
+        c = protocol.control
+        self.period_s = c.loop_period_s
+        self.loop = ControlLoop(
+            supervisor, self.period_s, c.fes_update_period_s, paced, protocol.safety.deadline_miss_threshold_s
+        )
+        g = protocol.calibration.hold
+        self.hold_law = PositionHold(g.kp, g.ki, g.kd, protocol.safety.exo_torque_max_nm)
+        last = supervisor.exo.last
+        self.setpoint_rad = last.theta_rad if last is not None else 0.0
+
+    def _torque(self, reference: Callable[[float], float]) -> Callable[[float, JointState], float]:
+        law, dt = self.hold_law, self.period_s
+
+        def torque(t: float, state: JointState) -> float:
+            return law.torque(reference(t), state.theta_rad, state.theta_dot_rad_s, dt)
+
+        return torque
+
+    def move(self, target_rad: float, duration_s: float) -> Recording:
+        start = self.setpoint_rad
+        self.setpoint_rad = target_rad
+        return self.loop.run(
+            duration_s, self._torque(lambda t: minimum_jerk(t, duration_s, start, target_rad))
+        )
+
+    def hold(self, duration_s: float, pulses: PulseLaw | None = None) -> Recording:
+        target = self.setpoint_rad
+        return self.loop.run(duration_s, self._torque(lambda _t: target), pulses)
+
+
+# ------------------------------------------------------------------------------------ gravity
+
+
+@dataclass
+class GravityHolds:
+    """Steady holds of the relaxed arm: per hold the mean angle and torque, and the raw samples."""
+
+    target_rad: np.ndarray
+    theta_rad: np.ndarray
+    tau_nm: np.ndarray
+    samples: Recording
+
+
+def measure_gravity(
+    rig: CalibrationRig, s: GravityCalibration, progress: Progress = _no_progress
+) -> GravityHolds:
+    parts, thetas, taus = [], [], []
+    for i, angle in enumerate(s.angles_rad):
+        rig.move(angle, s.move_s)
+        rig.hold(s.settle_s)
+        rec = rig.hold(s.hold_s)
+        thetas.append(float(np.mean(rec.theta)))
+        taus.append(float(np.mean(rec.tau_exo)))
+        parts.append(rec)
+        progress((i + 1) / len(s.angles_rad))
+    return GravityHolds(
+        np.array(s.angles_rad), np.array(thetas), np.array(taus), Recording.concatenate(parts, rig.period_s)
+    )
+
+
+# ------------------------------------------------------------------------------- recruitment
+
+
+def _silence(_t: float, _st: JointState) -> dict[str, float]:
+    """No stimulation, but the stimulator keeps hearing from the host."""
+    return {"biceps": 0.0, "triceps": 0.0}
+
+
+def _only(muscle: str, pw_s: float) -> dict[str, float]:
+    return {"biceps": pw_s if muscle == "biceps" else 0.0, "triceps": pw_s if muscle == "triceps" else 0.0}
+
+
+def response_nm(rec: Recording, sign: float, baseline_end_s: float, start_s: float, end_s: float) -> float:
+    """Mean muscle torque magnitude in [start, end) against the unstimulated baseline [0, baseline_end):
+    the exo's extra holding torque, sign-corrected."""
+    t = rec.t
+    base = rec.tau_exo[t < baseline_end_s]
+    window = rec.tau_exo[(t >= start_s) & (t < end_s)]
+    return float(-sign * (np.mean(window) - np.mean(base)))
+
+
+def search_pulse_widths(
+    rig: CalibrationRig,
+    muscle: str,
+    sign: float,
+    s: RecruitmentCalibration,
+    device_min_s: float,
+    ceiling_s: float,
+    ask_comfort: AskComfort,
+    progress: Progress = _no_progress,
+) -> tuple[float, float]:
+    """Guided search: raise pw in small steps; pw_min = first measurable torque, pw_max = last accepted."""
+    pw = max(s.pw_search_start_s, device_min_s)
+    pw_min: float | None = None
+    accepted: float | None = None
+    rig.hold(s.baseline_window_s)
+    while pw <= ceiling_s + 1e-12:
+        if not ask_comfort(muscle, pw):
+            break
+        accepted = pw
+
+        def train(t: float, _st: JointState, level: float = pw) -> dict[str, float]:
+            return _only(muscle, level if t >= s.baseline_window_s else 0.0)
+
+        rec = rig.hold(s.baseline_window_s + s.pw_search_train_s, train)
+        half = s.baseline_window_s + 0.5 * s.pw_search_train_s
+        if (
+            pw_min is None
+            and response_nm(rec, sign, s.baseline_window_s, half, rec.t[-1] + 1e-9) >= s.measurable_torque_nm
+        ):
+            pw_min = pw
+        rig.hold(s.pw_search_rest_s, _silence)
+        progress(min(pw / ceiling_s, 1.0))
+        pw = round((pw + s.pw_search_step_s) * 1e7) / 1e7  # whole 0.1 µs, no float creep
+    if accepted is None:
+        raise ValueError(f"the subject accepted no pulse width for the {muscle}")
+    if pw_min is None:
+        raise ValueError(f"no measurable {muscle} torque up to the comfort limit {accepted * 1e6:.0f} µs")
+    return pw_min, accepted
+
+
+@dataclass
+class SequenceEvent:
+    kind: str  # conditioning | impulse | ramp
+    start_s: float
+    duration_s: float
+
+
+@dataclass
+class RecruitmentSequence:
+    """The conditioning, impulse and ramp sequence as run: its events and every sample."""
+
+    muscle: str
+    pw_min_s: float
+    pw_max_s: float
+    events: list[SequenceEvent]
+    recording: Recording
+
+
+def sequence_events(s: RecruitmentCalibration) -> tuple[list[SequenceEvent], float]:
+    """Event timeline of the sequence (starting after one baseline window) and its total length."""
+    t = s.baseline_window_s
+    events = [SequenceEvent("conditioning", t, s.conditioning_s)]
+    t += s.conditioning_s + s.conditioning_rest_s
+    for _ in range(s.impulse_count):
+        events.append(SequenceEvent("impulse", t, s.impulse_s))
+        t += s.impulse_interval_s
+    for _ in range(s.ramp_count):
+        events.append(SequenceEvent("ramp", t, s.ramp_up_s + s.ramp_down_s))
+        t += s.ramp_up_s + s.ramp_down_s + s.ramp_rest_s
+    return events, t
+
+
+def sequence_pulse_width(
+    t: float, events: list[SequenceEvent], s: RecruitmentCalibration, pw_min_s: float, pw_max_s: float
+) -> float:
+    for e in events:
+        if e.start_s <= t < e.start_s + e.duration_s:
+            if e.kind != "ramp":
+                return pw_max_s
+            x = t - e.start_s
+            frac = x / s.ramp_up_s if x < s.ramp_up_s else 1.0 - (x - s.ramp_up_s) / s.ramp_down_s
+            return pw_min_s + (pw_max_s - pw_min_s) * frac
+    return 0.0
+
+
+def run_recruitment_sequence(
+    rig: CalibrationRig,
+    muscle: str,
+    s: RecruitmentCalibration,
+    pw_min_s: float,
+    pw_max_s: float,
+    progress: Progress = _no_progress,
+) -> RecruitmentSequence:
+    events, total = sequence_events(s)
+    rig.hold(1.0)  # settle before the baseline
+    chunks, done = [], 0.0
+    step = 2.0
+    while done < total - 1e-9:
+        length = min(step, total - done)
+
+        def pulses(t: float, _st: JointState, offset: float = done) -> dict[str, float]:
+            return _only(muscle, sequence_pulse_width(offset + t, events, s, pw_min_s, pw_max_s))
+
+        chunks.append(
+            rig.hold(
+                length,
+                pulses,
+            )
+        )
+        done += length
+        progress(done / total)
+    return RecruitmentSequence(
+        muscle, pw_min_s, pw_max_s, events, Recording.concatenate(chunks, rig.period_s)
+    )
+
+
+# -------------------------------------------------------------------------------- torque map
+
+
+@dataclass
+class TorqueMapPoints:
+    """Per muscle: the angle (rad) and signed max torque (N·m) of every measurement, in order run."""
+
+    order_rad: list[float]
+    theta_rad: dict[str, list[float]]
+    max_torque_nm: dict[str, list[float]]
+
+
+def measure_torque_map(
+    rig: CalibrationRig,
+    s: TorqueMapCalibration,
+    pw_max_s: dict[str, float],
+    signs: dict[str, float],
+    baseline_window_s: float,
+    rng: np.random.Generator,
+    progress: Progress = _no_progress,
+) -> TorqueMapPoints:
+    order: list[float] = []
+    theta: dict[str, list[float]] = {m: [] for m in pw_max_s}
+    torque: dict[str, list[float]] = {m: [] for m in pw_max_s}
+    total = s.passes * len(s.angles_rad)
+    for _ in range(s.passes):
+        for angle in rng.permutation(np.array(s.angles_rad)):
+            order.append(float(angle))
+            rig.move(float(angle), s.move_s)
+            rig.hold(s.settle_s)
+            for muscle, pw_max in pw_max_s.items():
+
+                def pulses(
+                    t: float, _st: JointState, muscle: str = muscle, pw_max: float = pw_max
+                ) -> dict[str, float]:
+                    x = t - baseline_window_s
+                    level = (
+                        0.0 if x < 0 else pw_max * min(x / s.ramp_s, 1.0) if x < s.ramp_s + s.hold_s else 0.0
+                    )
+                    return _only(muscle, level)
+
+                rec = rig.hold(baseline_window_s + s.ramp_s + s.hold_s, pulses)
+                start = baseline_window_s + s.ramp_s + 0.5 * s.hold_s
+                magnitude = response_nm(rec, signs[muscle], baseline_window_s, start, rec.t[-1] + 1e-9)
+                theta[muscle].append(float(np.mean(rec.theta[rec.t >= start])))
+                torque[muscle].append(signs[muscle] * magnitude)
+                rig.hold(s.rest_s, _silence)
+            progress(len(order) / total)
+    return TorqueMapPoints(order, theta, torque)

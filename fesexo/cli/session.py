@@ -1,0 +1,178 @@
+"""`fesexo session show`: what a session file holds, as tables or as one JSON document."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import h5py
+import numpy as np
+import typer
+from rich.table import Table
+
+from fesexo.calibration.gravity import GravityModel
+from fesexo.calibration.recruitment import RecruitmentCurve
+from fesexo.calibration.torque_map import TorqueMap
+from fesexo.cli.ui import console, guarded
+from fesexo.hardware.sim.subject import MuscleTruth
+from fesexo.session.store import open_session, read_tree, session_path, steps_done
+
+app = typer.Typer(help="Inspect session files.", no_args_is_help=True)
+GRID_POINTS = 25
+MAP_RANGE_DEG = (-65.0, 20.0)
+
+
+def _curve_grid(c: RecruitmentCurve) -> np.ndarray:
+    return np.linspace(c.pw_min_s, c.pw_max_s, GRID_POINTS)
+
+
+def _angle_grid() -> np.ndarray:
+    return np.radians(np.linspace(*MAP_RANGE_DEG, GRID_POINTS))
+
+
+def summarize(f: h5py.File) -> dict[str, Any]:
+    """The session as plain data: calibration on fixed grids, and the simulator's truth on the same grids."""
+    subject = read_tree(f["subject"])
+    out: dict[str, Any] = {
+        "subject": str(subject["id"]),
+        "rig": str(subject.get("rig_kind", "hardware")),
+        "steps_done": steps_done(f),
+        "calibration": {},
+        "trials": [],
+        "events": [],
+    }
+    cal: dict[str, Any] = out["calibration"]
+    curves: dict[str, RecruitmentCurve] = {}
+    if "gravity" in out["steps_done"]:
+        g = GravityModel.from_dict(read_tree(f["calibration/gravity/fit"]))
+        cal["gravity"] = {
+            "M_nm": g.gravity_gain_nm,
+            "theta_rest_deg": math.degrees(g.theta_rest_rad),
+            "r2": g.r2,
+        }
+    if "recruitment" in out["steps_done"]:
+        cal["recruitment"] = {}
+        for muscle in f["calibration/recruitment"]:
+            c = RecruitmentCurve.from_dict(read_tree(f[f"calibration/recruitment/{muscle}/fit"]))
+            curves[muscle] = c
+            grid = _curve_grid(c)
+            cal["recruitment"][muscle] = {
+                "pw_min_us": c.pw_min_s * 1e6,
+                "pw_max_us": c.pw_max_s * 1e6,
+                "time_to_peak_s": c.time_to_peak_s,
+                "curve": {"pw_us": (grid * 1e6).tolist(), "activation": c.predict(grid).tolist()},
+            }
+    if "torque-map" in out["steps_done"]:
+        cal["torque_map"] = {}
+        grid = _angle_grid()
+        for muscle in f["calibration/torque_map"]:
+            if not isinstance(f[f"calibration/torque_map/{muscle}"], h5py.Group):
+                continue
+            g = f[f"calibration/torque_map/{muscle}"]
+            tm = TorqueMap.from_dict(
+                {**read_tree(g["fit"]), "theta_rad": g["theta"][()], "max_torque_nm": g["max_torque"][()]}
+            )
+            mean, std = tm.predict(grid, return_std=True)
+            cal["torque_map"][muscle] = {
+                "angle_deg": np.degrees(grid).tolist(),
+                "max_torque_nm": mean.tolist(),
+                "std_nm": std.tolist(),
+            }
+    if "simulator/truth" in f:
+        out["truth"] = _truth(read_tree(f["simulator/truth"]), curves)
+    if "events" in f:
+        ev = f["events"]
+        out["events"] = [
+            {
+                "time_s": float(t),
+                "kind": k.decode() if isinstance(k, bytes) else str(k),
+                "detail": d.decode() if isinstance(d, bytes) else str(d),
+            }
+            for t, k, d in zip(ev["time"][()], ev["kind"][()], ev["detail"][()], strict=True)
+        ]
+    return out
+
+
+def _truth(truth: dict[str, Any], curves: dict[str, RecruitmentCurve]) -> dict[str, Any]:
+    """The virtual subject's true values, expressed the way the estimates are (for evaluation only)."""
+    out: dict[str, Any] = {
+        "gravity": {
+            "M_nm": truth["gravity_gain_nm"],
+            "theta_rest_deg": math.degrees(truth["theta_rest_rad"]),
+            "r2": 1.0,
+        },
+        "recruitment": {},
+        "torque_map": {},
+    }
+    for muscle in ("biceps", "triceps"):
+        m = MuscleTruth(**truth[muscle])
+        c = curves.get(muscle)
+        if c is None:
+            continue
+        grid = _curve_grid(c)
+        full = m.recruitment(c.pw_max_s, c.current_a)
+        out["recruitment"][muscle] = {
+            "pw_min_us": c.pw_min_s * 1e6,
+            "pw_max_us": c.pw_max_s * 1e6,
+            "time_to_peak_s": m.time_to_peak_s,
+            "curve": {
+                "pw_us": (grid * 1e6).tolist(),
+                "activation": [m.recruitment(pw, c.current_a) / full for pw in grid],
+            },
+        }
+        angles = _angle_grid()
+        out["torque_map"][muscle] = {
+            "angle_deg": np.degrees(angles).tolist(),
+            "max_torque_nm": [m.sign * m.max_torque_nm(a) * full for a in angles],
+            "std_nm": [0.0] * len(angles),
+        }
+    return out
+
+
+@app.command("show")
+@guarded
+def show(
+    subject: Annotated[str, typer.Argument(help="Subject id.")],
+    sessions: Annotated[Path, typer.Option("--sessions", help="Folder of session files.")] = Path("sessions"),
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON document instead of tables.")
+    ] = False,
+) -> None:
+    """Summarize a subject's session file."""
+    with open_session(session_path(sessions, subject), subject) as f:
+        summary = summarize(f)
+    if as_json:
+        typer.echo(json.dumps(summary, indent=1))
+        return
+    console.print(
+        f"[bold]{summary['subject']}[/] ({summary['rig']} rig) — steps done: "
+        f"{', '.join(summary['steps_done']) or 'none'}"
+    )
+    cal = summary["calibration"]
+    if "gravity" in cal:
+        g = cal["gravity"]
+        console.print(
+            f"gravity: M = {g['M_nm']:.3f} N·m, θ_rest = {g['theta_rest_deg']:.1f}°, R² = {g['r2']:.4f}"
+        )
+    if "recruitment" in cal:
+        t = Table(title="recruitment", header_style="bold")
+        for col in ("muscle", "pw_min (µs)", "pw_max (µs)", "T_p (ms)"):
+            t.add_column(col)
+        for m, r in cal["recruitment"].items():
+            t.add_row(m, f"{r['pw_min_us']:.0f}", f"{r['pw_max_us']:.0f}", f"{r['time_to_peak_s'] * 1e3:.0f}")
+        console.print(t)
+    if "torque_map" in cal:
+        t = Table(title="max-torque map (N·m)", header_style="bold")
+        t.add_column("angle (°)")
+        muscles = list(cal["torque_map"])
+        for m in muscles:
+            t.add_column(m)
+        grid = cal["torque_map"][muscles[0]]["angle_deg"]
+        for i in range(0, len(grid), 4):
+            t.add_row(
+                f"{grid[i]:.0f}", *(f"{cal['torque_map'][m]['max_torque_nm'][i]:+.2f}" for m in muscles)
+            )
+        console.print(t)
+    console.print(f"trials: {len(summary['trials'])}; events: {len(summary['events'])}")

@@ -1,0 +1,93 @@
+"""The 1 kHz rig loop: one torque command per period, pulse widths every FES period, recorded.
+
+Used by calibration procedures and trials alike. Lockstep rigs run it as fast as the machine
+allows; wall-clock rigs are paced to the period, and lateness beyond the protocol's threshold
+counts as a deadline miss for the supervisor. Samples go to preallocated arrays: no disk I/O.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from fesexo.hardware.exo_can import JointState
+from fesexo.safety import Supervisor
+
+TorqueLaw = Callable[[float, JointState], float]
+PulseLaw = Callable[[float, JointState], dict[str, float]]
+
+
+@dataclass
+class Recording:
+    """Samples of one loop run (t from the run's start; SI units)."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    theta_dot: np.ndarray
+    tau_exo: np.ndarray  # as the drive reports it
+    tau_cmd: np.ndarray
+    pw_biceps: np.ndarray
+    pw_triceps: np.ndarray
+    late_s: np.ndarray
+
+    @staticmethod
+    def concatenate(parts: list[Recording], period_s: float) -> Recording:
+        fields = {
+            name: np.concatenate([getattr(p, name) for p in parts]) for name in Recording.__dataclass_fields__
+        }
+        fields["t"] = np.arange(len(fields["t"])) * period_s
+        return Recording(**fields)
+
+
+class ControlLoop:
+    """Runs torque (and pulse-width) laws through the supervisor for a given duration."""
+
+    def __init__(
+        self,
+        supervisor: Supervisor,
+        period_s: float,
+        fes_period_s: float,
+        paced: bool,
+        miss_threshold_s: float,
+    ) -> None:
+        self.supervisor = supervisor
+        self.period_s = period_s
+        self.fes_every = max(1, round(fes_period_s / period_s))
+        self.keepalive_every = max(1, round(0.1 / period_s))
+        self.paced = paced
+        self.miss_threshold_s = miss_threshold_s
+
+    def run(self, duration_s: float, torque: TorqueLaw, pulses: PulseLaw | None = None) -> Recording:
+        n = max(1, round(duration_s / self.period_s))
+        rec = Recording(*(np.zeros(n) for _ in range(8)))
+        state = self.supervisor.exo.last
+        if state is None:
+            raise RuntimeError("the rig must be armed before the loop runs")
+        sup = self.supervisor
+        pw = {"biceps": 0.0, "triceps": 0.0}
+        next_tick = time.perf_counter()
+        for k in range(n):
+            t = k * self.period_s
+            if pulses is not None and k % self.fes_every == 0:
+                pw = sup.set_pulse_widths(pulses(t, state))
+            elif pulses is None and k % self.keepalive_every == 0:
+                sup.keep_alive()
+            tau = torque(t, state)
+            state = sup.command_torque(tau)
+            rec.t[k], rec.theta[k], rec.theta_dot[k] = t, state.theta_rad, state.theta_dot_rad_s
+            rec.tau_exo[k], rec.tau_cmd[k] = state.tau_exo_nm, tau
+            rec.pw_biceps[k], rec.pw_triceps[k] = pw.get("biceps", 0.0), pw.get("triceps", 0.0)
+            if self.paced:
+                next_tick += self.period_s
+                late = time.perf_counter() - next_tick
+                if late < 0.0:
+                    time.sleep(-late)
+                    late = 0.0
+                rec.late_s[k] = late
+                if late > self.miss_threshold_s:
+                    sup.deadline_missed(late)
+                    next_tick = time.perf_counter()
+        return rec

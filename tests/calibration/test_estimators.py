@@ -1,0 +1,115 @@
+"""Calibration estimators on synthetic data: fit, predict, inverse, and rebuilding from numbers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fesexo.calibration.gravity import GravityModel
+from fesexo.calibration.recruitment import (
+    RecruitmentCurve,
+    deconvolve,
+    fit_twitch,
+    step_response,
+    train_response,
+)
+from fesexo.calibration.torque_map import TorqueMap
+
+
+def test_gravity_fit_recovers_m_and_rest_angle() -> None:
+    rng = np.random.default_rng(0)
+    theta = np.radians(np.linspace(-65, 20, 8))
+    tau = 2.7 * np.sin(theta - math.radians(-38.0)) + rng.normal(0, 0.01, theta.size)
+    model = GravityModel().fit(theta, tau)
+    assert model.gravity_gain_nm == pytest.approx(2.7, rel=0.01)
+    assert math.degrees(model.theta_rest_rad) == pytest.approx(-38.0, abs=0.5)
+    assert model.acceptable(0.9)
+    back = GravityModel.from_dict(model.to_dict())
+    np.testing.assert_allclose(back.predict(theta), model.predict(theta))
+
+
+def test_gravity_fit_of_noise_is_flagged_poor() -> None:
+    rng = np.random.default_rng(1)
+    model = GravityModel().fit(np.radians(np.linspace(-65, 20, 8)), rng.normal(0, 1, 8))
+    assert not model.acceptable(0.9)
+
+
+def _curve() -> RecruitmentCurve:
+    pw = np.linspace(20e-6, 50e-6, 400)
+    true = 1.5 / (1 + np.exp(-0.35e6 * (pw - 20e-6 - 14e-6))) - 1.5 / (1 + np.exp(0.35e6 * 14e-6))
+    return RecruitmentCurve(
+        pw_min_s=20e-6, pw_max_s=50e-6, current_a=0.06, time_to_peak_s=0.08, delay_s=0.03
+    ).fit(pw, true)
+
+
+def test_recruitment_fit_predict_and_closed_form_inverse() -> None:
+    curve = _curve()
+    assert float(curve.predict(50e-6)) == pytest.approx(1.0)
+    assert float(curve.predict(19e-6)) == 0.0
+    pws = np.linspace(25e-6, 50e-6, 20)
+    np.testing.assert_allclose(curve.inverse(curve.predict(pws)), pws, atol=1e-8)
+    assert float(curve.inverse(0.0)) == 0.0
+    assert float(curve.inverse(1.5)) == pytest.approx(50e-6)  # clamped to pw_max
+    curve.threshold_s = 15e-6  # a muscle already active at the device's smallest pulse width
+    at_pw_min = float(curve.predict(20e-6))
+    assert at_pw_min > 0.0
+    assert float(curve.inverse(0.5 * at_pw_min)) == 0.0  # would need a pw below pw_min: none
+
+
+def test_recruitment_curve_rebuilds_from_numbers_only() -> None:
+    curve = _curve()
+    back = RecruitmentCurve.from_dict(curve.to_dict())
+    grid = np.linspace(15e-6, 55e-6, 50)
+    np.testing.assert_array_equal(back.predict(grid), curve.predict(grid))
+
+
+def test_twitch_fit_recovers_time_to_peak_and_delay() -> None:
+    t = np.arange(0, 1.5, 1e-3)
+    y = train_response(t, 0.8, 0.031, 0.095, 0.2) + np.random.default_rng(2).normal(0, 0.005, t.size)
+    amplitude, delay, tp = fit_twitch(t, y, 0.2)
+    assert tp == pytest.approx(0.095, rel=0.05)
+    assert delay == pytest.approx(0.031, abs=0.004)
+    assert amplitude == pytest.approx(0.8, rel=0.05)
+
+
+def test_step_response_is_critically_damped_with_peak_rate_at_tp() -> None:
+    t = np.arange(0, 1, 1e-4)
+    s = step_response(t, 0.1)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(1.0, abs=1e-3)
+    assert t[np.argmax(np.diff(s))] == pytest.approx(0.1, abs=1e-3)
+
+
+def test_deconvolution_undoes_activation_dynamics_and_delay() -> None:
+    dt = 1e-3
+    t = np.arange(0, 6, dt)
+    static = np.clip(np.where(t < 2, t / 2, np.where(t < 4, (4 - t) / 2, 0.0)), 0, 1) ** 2
+    # pass the static torque through ω²/(s+ω)² and a 30 ms delay
+    w, state, rate, out = 1 / 0.08, 0.0, 0.0, []
+    delayed = np.concatenate([np.zeros(30), static[:-30]])
+    for u in delayed:
+        acc = w * w * (u - state) - 2 * w * rate
+        rate += acc * dt
+        state += rate * dt
+        out.append(state)
+    measured = np.array(out)
+    recovered = deconvolve(measured, dt, 0.08, 0.03, 2.0, 2, 4)
+    assert np.sqrt(np.mean((measured - static) ** 2)) > 0.03
+    assert np.sqrt(np.mean((recovered - static) ** 2)) < 0.02
+
+
+def test_torque_map_predicts_with_uncertainty_and_rebuilds_without_pickle() -> None:
+    rng = np.random.default_rng(3)
+    theta = np.tile(np.radians(np.linspace(-65, 20, 8)), 3)
+    truth = 1.8 * (0.4 + 0.6 * np.exp(-0.5 * ((theta - 0.1) / 0.8) ** 2))
+    tm = TorqueMap(sign=1.0).fit(theta, truth + rng.normal(0, 0.03, theta.size))
+    grid = np.radians(np.linspace(-65, 20, 30))
+    mean, std = tm.predict(grid, return_std=True)
+    expected = 1.8 * (0.4 + 0.6 * np.exp(-0.5 * ((grid - 0.1) / 0.8) ** 2))
+    assert np.max(np.abs(mean - expected)) < 0.1
+    assert np.all(std > 0)
+    back = TorqueMap.from_dict(tm.to_dict())
+    m2, s2 = back.predict(grid, return_std=True)
+    np.testing.assert_allclose(m2, mean, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(s2, std, rtol=1e-9, atol=1e-12)
