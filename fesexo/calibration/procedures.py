@@ -17,6 +17,7 @@ from fesexo.protocol import GravityCalibration, Protocol, RecruitmentCalibration
 from fesexo.safety import Supervisor
 
 Progress = Callable[[float], None]  # fraction of the procedure done, 0…1
+ActivationModel = Callable[[str, np.ndarray, float], np.ndarray]  # (muscle, pw series, dt) -> activation
 AskComfort = Callable[[str, float], bool]  # (muscle, pulse width s) -> the subject accepts it
 
 
@@ -245,7 +246,11 @@ def measure_torque_map(
     baseline_window_s: float,
     rng: np.random.Generator,
     progress: Progress = _no_progress,
+    expected_activation: ActivationModel | None = None,
 ) -> TorqueMapPoints:
+    """Max torque per angle and muscle: the extra holding torque over the second half of the hold at
+    pw_max, divided by the activation the muscle's own calibrated dynamics predict there (so the
+    hold need not wait for the last percent of the rise, and the muscle tires less)."""
     order: list[float] = []
     theta: dict[str, list[float]] = {m: [] for m in pw_max_s}
     torque: dict[str, list[float]] = {m: [] for m in pw_max_s}
@@ -269,6 +274,10 @@ def measure_torque_map(
                 rec = rig.hold(baseline_window_s + s.ramp_s + s.hold_s, pulses)
                 start = baseline_window_s + s.ramp_s + 0.5 * s.hold_s
                 magnitude = response_nm(rec, signs[muscle], baseline_window_s, start, rec.t[-1] + 1e-9)
+                if expected_activation is not None:
+                    pw = rec.pw_biceps if muscle == "biceps" else rec.pw_triceps
+                    activation = expected_activation(muscle, pw, rig.period_s)
+                    magnitude /= float(np.mean(activation[rec.t >= start]))
                 theta[muscle].append(float(np.mean(rec.theta[rec.t >= start])))
                 torque[muscle].append(signs[muscle] * magnitude)
                 rig.hold(s.rest_s, _silence)

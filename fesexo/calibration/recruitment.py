@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import cont2discrete, lfilter
 
 from fesexo.errors import SessionError
 from fesexo.protocol import RecruitmentCalibration
@@ -171,6 +172,16 @@ class RecruitmentCurve:
         pw = np.where(np.isfinite(pw), pw, self.pw_max_s)
         # at or below pw_min the muscle is not stimulated at all (the curve is not known there)
         return np.where((alpha <= 0.0) | (pw <= self.pw_min_s), 0.0, pw)
+
+    def activation_response(self, pw_s: np.ndarray, dt_s: float) -> np.ndarray:
+        """Activation the model predicts for a pulse-width series starting at rest: recruitment,
+        transport delay, then ω²/(s + ω)² (exact zero-order-hold discretization)."""
+        u = self.predict(np.asarray(pw_s, dtype=float))
+        shift = round(self.delay_s / dt_s)
+        u = np.concatenate([np.zeros(shift), u[: len(u) - shift]]) if shift else u
+        w = 1.0 / self.time_to_peak_s
+        (num, den, _dt) = cont2discrete(([w * w], [1.0, 2.0 * w, w * w]), dt_s, method="zoh")
+        return lfilter(np.ravel(num), den, u)
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -37,6 +37,7 @@ from fesexo.session.store import (
     STEPS,
     SessionStore,
     open_session,
+    replace_group,
     session_path,
     steps_done,
     write_dataset,
@@ -182,9 +183,7 @@ def _gravity_step(protocol: Protocol, rig: CalibrationRig, store: SessionStore, 
     )
 
     def write(f: h5py.File) -> None:
-        if "calibration/gravity" in f:
-            del f["calibration/gravity"]
-        g = f.require_group("calibration").create_group("gravity")
+        g = replace_group(f, "calibration/gravity")
         write_dataset(g, "target_angle", holds.target_rad, "rad")
         write_dataset(g, "theta", holds.theta_rad, "rad")
         write_dataset(g, "tau", holds.tau_nm, "N*m")
@@ -296,9 +295,7 @@ def _recruitment_step(
     figure = figures.recruitment_figure(store.path.with_name(f"{store.subject_id}-recruitment.png"), analyses)
 
     def write(f: h5py.File) -> None:
-        if "calibration/recruitment" in f:
-            del f["calibration/recruitment"]
-        group = f.require_group("calibration").create_group("recruitment")
+        group = replace_group(f, "calibration/recruitment")
         for muscle, a in analyses.items():
             rec, pw, events = raw[muscle]
             g = group.create_group(muscle)
@@ -336,6 +333,7 @@ def _torque_map_step(
             protocol.calibration.recruitment.baseline_window_s,
             rng,
             p,
+            lambda m, pw, dt: curves[m].activation_response(pw, dt),
         ),
     )
     maps = {
@@ -358,9 +356,7 @@ def _torque_map_step(
     figure = figures.torque_map_figure(store.path.with_name(f"{store.subject_id}-torque-map.png"), maps)
 
     def write(f: h5py.File) -> None:
-        if "calibration/torque_map" in f:
-            del f["calibration/torque_map"]
-        group = f.require_group("calibration").create_group("torque_map")
+        group = replace_group(f, "calibration/torque_map")
         write_dataset(group, "order", points.order_rad, "rad")
         for m, tm in maps.items():
             g = group.create_group(m)

@@ -47,6 +47,13 @@ def write_dataset(group: h5py.Group, name: str, data: Any, unit: str) -> h5py.Da
     return ds
 
 
+def replace_group(f: h5py.File, path: str) -> h5py.Group:
+    """An empty group at this path (a redone step replaces what the step wrote before)."""
+    if path in f:
+        del f[path]
+    return f.create_group(path)
+
+
 def write_tree(group: h5py.Group, values: dict[str, Any]) -> None:
     """Nested dict of numbers and strings -> subgroups and attributes (no pickling, ever)."""
     for key, value in values.items():

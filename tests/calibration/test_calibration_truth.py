@@ -2,9 +2,8 @@
 
 Tolerances (issue #4): gravity |ΔM| ≤ 5 % and |Δθ_rest| ≤ 2°; recruitment activation within 0.08
 of the truth over pw_min…pw_max, time-to-peak within 20 %, deconvolved fit closer to the truth
-than a sigmoid fitted to the raw ramp torque; torque map within 15 % or 0.15 N·m. (The issue's
-95 %-band coverage is not met yet: fatigue during the sweep biases the map 2–4 % low, more than
-the band's width; see the note on issue #4.)
+than a sigmoid fitted to the raw ramp torque; torque map within 15 % or 0.15 N·m and the truth
+inside the 95 % band at ≥ 90 % of grid angles.
 """
 
 from __future__ import annotations
@@ -104,7 +103,7 @@ def test_deconvolved_fit_beats_a_fit_to_the_raw_ramp_torque(
 
 @pytest.mark.parametrize("subject", SUBJECTS)
 @pytest.mark.parametrize("muscle", MUSCLES)
-def test_torque_map_matches_the_truth(
+def test_torque_map_matches_the_truth_within_its_band(
     calibrated: dict[str, tuple[dict[str, Any], Path]], subject: str, muscle: str
 ) -> None:
     summary, _ = calibrated[subject]
@@ -114,7 +113,7 @@ def test_torque_map_matches_the_truth(
     sign = 1.0 if muscle == "biceps" else -1.0
     assert np.all(sign * mean > 0)  # signed as the muscle acts
     assert np.all(np.abs(mean - true) <= np.maximum(0.15 * np.abs(true), 0.15))
-    assert np.all(std > 0)
+    assert np.mean(np.abs(mean - true) <= 1.96 * std) >= 0.9
 
 
 @pytest.mark.parametrize("subject", SUBJECTS[:1])
