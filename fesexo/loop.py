@@ -34,6 +34,14 @@ class Recording:
     late_s: np.ndarray
 
     @staticmethod
+    def empty(n: int) -> Recording:
+        return Recording(*(np.zeros(n) for _ in range(8)))
+
+    def head(self, n: int) -> Recording:
+        """The first n samples."""
+        return Recording(**{name: getattr(self, name)[:n] for name in Recording.__dataclass_fields__})
+
+    @staticmethod
     def concatenate(parts: list[Recording], period_s: float) -> Recording:
         fields = {
             name: np.concatenate([getattr(p, name) for p in parts]) for name in Recording.__dataclass_fields__
@@ -59,16 +67,20 @@ class ControlLoop:
         self.keepalive_every = max(1, round(0.1 / period_s))
         self.paced = paced
         self.miss_threshold_s = miss_threshold_s
+        self.samples_done = 0  # of the last run, also when it was stopped by an exception
 
-    def run(self, duration_s: float, torque: TorqueLaw, pulses: PulseLaw | None = None) -> Recording:
+    def run(self, duration_s: float, torque: TorqueLaw, pulses: PulseLaw | None = None,
+            into: Recording | None = None) -> Recording:  # fmt: skip
+        """Run for duration_s; samples go to ``into`` if given (kept by the caller if a stop interrupts)."""
         n = max(1, round(duration_s / self.period_s))
-        rec = Recording(*(np.zeros(n) for _ in range(8)))
+        rec = into if into is not None else Recording.empty(n)
         state = self.supervisor.exo.last
         if state is None:
             raise RuntimeError("the rig must be armed before the loop runs")
         sup = self.supervisor
         pw = {"biceps": 0.0, "triceps": 0.0}
         next_tick = time.perf_counter()
+        self.samples_done = 0
         for k in range(n):
             t = k * self.period_s
             if pulses is not None and k % self.fes_every == 0:
@@ -90,4 +102,5 @@ class ControlLoop:
                 if late > self.miss_threshold_s:
                     sup.deadline_missed(late)
                     next_tick = time.perf_counter()
+            self.samples_done = k + 1
         return rec

@@ -127,6 +127,7 @@ class Schedule:
 @dataclass(frozen=True)
 class ControllerModel:
     arm_mass_kg: float
+    exo_inertia_kgm2: float
     friction_kinetic_nm: float
     friction_viscous_nms: float
 
@@ -526,6 +527,7 @@ def _read_control(s: _Section, safety: Safety) -> Control:
     m = s.section("model")
     model = ControllerModel(
         arm_mass_kg=m.positive("arm_mass_kg", "kg", 20),
+        exo_inertia_kgm2=m.positive("exo_inertia_kgm2", "kg·m²", 5),
         friction_kinetic_nm=m.number("friction_kinetic_nm", "N·m", 0, 5),
         friction_viscous_nms=m.number("friction_viscous_nms", "N·m·s/rad", 0, 5),
     )

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -26,3 +31,28 @@ def write_protocol(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
     csv = default_protocol_path().parent / "cup_task_elbow.csv"
     (tmp_path / csv.name).write_bytes(csv.read_bytes())
     return path
+
+
+SUBJECTS = ["S11", "S12", "S13", "S14", "S15"]  # tuning used S01–S08; these virtual subjects are fresh
+
+
+def _fesexo(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fesexo", *args], capture_output=True, text=True, check=False, timeout=900
+    )
+
+
+@pytest.fixture(scope="session")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict[str, Any], Path]]:
+    sessions = tmp_path_factory.mktemp("sessions")
+
+    def run(subject: str) -> tuple[str, dict[str, Any]]:
+        done = _fesexo("calibrate", "--subject", subject, "--sessions", str(sessions), "--yes")
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+        shown = _fesexo("session", "show", subject, "--sessions", str(sessions), "--json")
+        assert shown.returncode == 0, shown.stderr
+        return subject, json.loads(shown.stdout)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = dict(pool.map(run, SUBJECTS))
+    return {s: (results[s], sessions / f"{s}.h5") for s in SUBJECTS}

@@ -39,11 +39,8 @@ def test_python_dash_m_fesexo_runs_the_cli() -> None:
 @pytest.mark.parametrize(
     "argv",
     [
-        ["calibrate", "--subject", "S01"],
-        ["run", "--subject", "S01"],
         ["report"],
         ["study", "--subjects", "3"],
-        ["session", "show", "S01"],
     ],
 )
 def test_commands_not_built_yet_say_so_and_fail(argv: list[str]) -> None:

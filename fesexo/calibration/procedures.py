@@ -48,7 +48,9 @@ class CalibrationRig:
         return torque
 
     def move(self, target_rad: float, duration_s: float) -> Recording:
-        start = self.setpoint_rad
+        """Minimum-jerk move from where the joint is now (another controller may have moved it)."""
+        last = self.loop.supervisor.exo.last
+        start = last.theta_rad if last is not None else self.setpoint_rad
         self.setpoint_rad = target_rad
         return self.loop.run(
             duration_s, self._torque(lambda t: minimum_jerk(t, duration_s, start, target_rad))

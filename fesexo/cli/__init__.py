@@ -10,6 +10,7 @@ from fesexo import __version__
 from fesexo.cli import calibrate as calibrate_cli
 from fesexo.cli import protocol as protocol_cli
 from fesexo.cli import rig as rig_cli
+from fesexo.cli import run as run_cli
 from fesexo.cli import session as session_cli
 from fesexo.cli.ui import not_available, options
 
@@ -41,10 +42,7 @@ def _root(
 app.command("calibrate")(calibrate_cli.calibrate)
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def run() -> None:
-    """Run the randomized trials of a calibrated subject (not available yet)."""
-    not_available("run", 5, "the trial runner with its four controllers")
+app.command("run")(run_cli.run)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

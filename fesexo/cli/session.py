@@ -80,6 +80,20 @@ def summarize(f: h5py.File) -> dict[str, Any]:
                 "max_torque_nm": mean.tolist(),
                 "std_nm": std.tolist(),
             }
+    if "trials" in f:
+        for name in sorted(f["trials"]):
+            a = f["trials"][name].attrs
+            out["trials"].append(
+                {
+                    "trial": name,
+                    "condition": str(a["condition"]),
+                    "status": str(a["status"]),
+                    "schedule_index": int(a["schedule_index"]),
+                    "rms_error_deg": float(a["rms_error_deg"]),
+                    "mean_sq_tau_exo_nm2": float(a["mean_sq_tau_exo_nm2"]),
+                    "deadline_misses": int(a["deadline_misses"]),
+                }
+            )
     if "simulator/truth" in f:
         out["truth"] = _truth(read_tree(f["simulator/truth"]), curves)
     if "events" in f:
@@ -173,6 +187,27 @@ def show(
         for i in range(0, len(grid), 4):
             t.add_row(
                 f"{grid[i]:.0f}", *(f"{cal['torque_map'][m]['max_torque_nm'][i]:+.2f}" for m in muscles)
+            )
+        console.print(t)
+    if summary["trials"]:
+        t = Table(title="trials", header_style="bold")
+        for col in (
+            "trial",
+            "condition",
+            "status",
+            "RMS error (°)",
+            "mean τ_exo² (N²·m²)",
+            "deadline misses",
+        ):
+            t.add_column(col)
+        for tr in summary["trials"]:
+            t.add_row(
+                tr["trial"],
+                tr["condition"],
+                tr["status"],
+                f"{tr['rms_error_deg']:.2f}",
+                f"{tr['mean_sq_tau_exo_nm2']:.3f}",
+                str(tr["deadline_misses"]),
             )
         console.print(t)
     console.print(f"trials: {len(summary['trials'])}; events: {len(summary['events'])}")

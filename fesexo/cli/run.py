@@ -1,0 +1,224 @@
+"""`fesexo run`: the randomized trials of a calibrated subject, each trial durable before the next."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Annotated
+
+import h5py
+import typer
+from rich.live import Live
+from rich.text import Text
+
+from fesexo.calibration.procedures import CalibrationRig
+from fesexo.cli.rig import connected_rig
+from fesexo.cli.ui import console, guarded
+from fesexo.errors import ConfigError, SessionError
+from fesexo.protocol import CONDITIONS, Protocol, load_protocol
+from fesexo.session.store import SessionStore, open_session, read_tree, session_path, write_dataset
+from fesexo.trial.model import load_subject_model
+from fesexo.trial.runner import ARRAYS, UNITS, TrialData, run_trial
+from fesexo.trial.schedule import make_schedule, schedule_seed
+from fesexo.trial.trajectory import load_trajectory
+
+
+def _read_state(f: h5py.File) -> tuple[list[str], dict[int, str]]:
+    """The schedule (if any) and, per schedule slot, the status of its last attempt."""
+    schedule = (
+        [c.decode() if isinstance(c, bytes) else str(c) for c in f["schedule/conditions"][()]]
+        if "schedule" in f
+        else []
+    )
+    status: dict[int, str] = {}
+    if "trials" in f:
+        for name in sorted(f["trials"]):
+            attrs = f["trials"][name].attrs
+            slot = int(attrs["schedule_index"])
+            if status.get(slot) != "complete":
+                status[slot] = str(attrs["status"])
+    return schedule, status
+
+
+def _write_trial(
+    store: SessionStore, attempt: int, slot: int, data: TrialData, events: list[tuple[float, str, str]]
+) -> None:
+    def write(f: h5py.File) -> None:
+        g = f.require_group("trials").create_group(f"{attempt:02d}")
+        for name in ARRAYS:
+            write_dataset(g, name, getattr(data, name), UNITS[name])
+        g.attrs.update(
+            {
+                "condition": data.condition,
+                "status": data.status,
+                "schedule_index": slot,
+                "detail": data.detail,
+                "rms_error_deg": data.rms_error_deg,
+                "mean_sq_tau_exo_nm2": data.mean_sq_tau_exo,
+                "deadline_misses": data.deadline_misses,
+                "wall_s": data.wall_s,
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            }
+        )
+        store.add_events(f, events)
+
+    store.update(write)
+
+
+def run(
+    subject: Annotated[str, typer.Option("--subject", help="Subject id.")],
+    condition: Annotated[
+        str | None, typer.Option("--condition", help="Run the next trial of this condition only.")
+    ] = None,
+    trials: Annotated[
+        int | None, typer.Option("--trials", min=1, help="Run at most this many trials.")
+    ] = None,
+    sessions: Annotated[Path, typer.Option("--sessions", help="Folder of session files.")] = Path("sessions"),
+    protocol_file: Annotated[Path | None, typer.Option("--protocol", help="Protocol TOML file.")] = None,
+    realtime: Annotated[
+        bool, typer.Option("--realtime", help="Run the simulated rig on the wall clock.")
+    ] = False,
+    yes: Annotated[bool, typer.Option("--yes", help="Confirm rest breaks automatically.")] = False,
+) -> None:
+    """Run the randomized trials of a calibrated subject (or the next trial of one condition)."""
+    run_trials(subject, condition, trials, sessions, protocol_file, realtime, yes)
+
+
+@guarded
+def run_trials(
+    subject: str,
+    condition: str | None,
+    trials: int | None,
+    sessions: Path,
+    protocol_file: Path | None,
+    realtime: bool,
+    yes: bool,
+) -> None:
+    if condition is not None and condition not in CONDITIONS:
+        raise ConfigError(
+            f"--condition {condition!r} is not a condition", hint=f"use one of {', '.join(CONDITIONS)}"
+        )
+    protocol = load_protocol(protocol_file)
+    path = session_path(sessions, subject)
+    model = load_subject_model(path, subject, protocol)
+    with open_session(path, subject) as f:
+        if str(f.attrs.get("protocol_sha256")) != protocol.sha256:
+            raise SessionError(
+                f"{path} was recorded with a different protocol",
+                hint="use the protocol the session started with (it is stored in the file)",
+            )
+        schedule, status = _read_state(f)
+        attempts = len(f["trials"]) if "trials" in f else 0
+        subject_attrs = read_tree(f["subject"])
+    store = SessionStore(path, subject)
+    sched = protocol.schedule
+    if not schedule:
+        seed = schedule_seed(subject, protocol.rig.cohort_seed)
+        schedule = make_schedule(sched.conditions, sched.repetitions, seed)
+
+        def write_schedule(f: h5py.File) -> None:
+            g = f.create_group("schedule")
+            write_dataset(g, "conditions", schedule, "")
+            g.attrs["seed"] = seed
+
+        store.update(write_schedule)
+        console.print(f"schedule created (seed {seed}): {' '.join(schedule)}")
+    todo = [
+        i
+        for i, c in enumerate(schedule)
+        if status.get(i) != "complete" and (condition is None or c == condition)
+    ]
+    if not todo:
+        console.print(
+            "[green]every scheduled trial is complete[/]"
+            if condition is None
+            else f"[green]every {condition} trial is complete[/]"
+        )
+        return
+    todo = todo[: trials if trials is not None else (1 if condition is not None else len(todo))]
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    console.print(
+        f"{subject}: {len(todo)} trial(s) to run; model J = {model.plant.inertia_kgm2:.3f} kg·m², "
+        f"M = {model.plant.gravity_gain_nm:.2f} N·m "
+        f"(forearm {subject_attrs['forearm_length_m'] * 100:.0f} cm)"
+    )
+    with connected_rig(protocol, subject, realtime) as (sim, _devices, sup), sup.signals():
+        sup.arm(protocol.stimulation.frequency_hz)
+        rig = CalibrationRig(protocol, sup, paced=sim is None or realtime)
+        written = 0
+        for slot in todo:
+            if slot != todo[0] and sched.inter_trial_rest_s > 0 and sim is not None:
+                sim.rest(sched.inter_trial_rest_s)  # the short rest between trials
+            attempts += 1
+            cond = schedule[slot]
+            rig.move(model.theta_rest_rad, 2.0)
+            rig.hold(0.5)
+            if sim is not None:
+                sim.body.start_trial()  # the virtual subject's recruitment drifts from trial to trial
+            header = f"trial {slot + 1}/{len(schedule)} ({cond})"
+            try:
+                data = _run_live(protocol, sup, rig, cond, model, trajectory, header)
+            except BaseException as exc:
+                partial = getattr(exc, "trial", None)
+                if partial is not None:
+                    new = [(e.time_s, e.kind, e.detail) for e in sup.events[written:]]
+                    _write_trial(store, attempts, slot, partial, new)
+                    console.print(
+                        f"[red]{header} aborted[/] after {len(partial.t) / 1000:.1f} s; kept as aborted"
+                    )
+                raise
+            new = [(e.time_s, e.kind, e.detail) for e in sup.events[written:]]
+            written = len(sup.events)
+            _write_trial(store, attempts, slot, data, new)
+            status[slot] = "complete"
+            console.print(
+                f"{header}: RMS error {data.rms_error_deg:.2f}°, "
+                f"mean τ_exo² {data.mean_sq_tau_exo:.3f} N²·m², "
+                f"deadline misses {data.deadline_misses}, {data.wall_s:.1f} s"
+            )
+            if (
+                sum(1 for s in status.values() if s == "complete") == sched.rest_after_trial
+                and slot != todo[-1]
+            ):
+                _rest_break(protocol, sim, yes)
+        sup.release()
+    done = sum(1 for s in status.values() if s == "complete")
+    console.print(f"[bold green]{done}/{len(schedule)} trials complete[/]")
+
+
+def _rest_break(protocol: Protocol, sim: object, yes: bool) -> None:
+    rest = protocol.schedule.rest_s
+    console.print(f"[bold]rest break[/]: {rest:.0f} s after trial {protocol.schedule.rest_after_trial}")
+    if not yes:
+        typer.confirm("the subject has rested; continue?", default=True, abort=True)
+    if sim is not None:
+        sim.rest(rest)  # type: ignore[attr-defined]
+
+
+def _run_live(
+    protocol: Protocol,
+    sup: object,
+    rig: CalibrationRig,
+    cond: str,
+    model: object,
+    trajectory: object,
+    header: str,
+) -> TrialData:
+    text = Text(header)
+    last = [0.0]
+
+    def on_sample(k: int, d: TrialData) -> None:
+        now = time.perf_counter()
+        if now - last[0] < 0.1:
+            return
+        last[0] = now
+        text.plain = (
+            f"{header}  t {d.t[k]:5.2f} s  θ {math.degrees(d.theta[k]):6.1f}°  "
+            f"θ_d {math.degrees(d.theta_d[k]):6.1f}°  "
+            f"τ_exo {d.tau_exo[k]:+5.2f} N·m  τ_fes {d.tau_fes_cmd[k]:+5.2f} N·m  "
+            f"pw {d.pw_biceps[k] * 1e6:3.0f}/{d.pw_triceps[k] * 1e6:3.0f} µs"
+        )
+
+    with Live(text, console=console, refresh_per_second=4, transient=True):
+        return run_trial(protocol, sup, rig.loop, cond, model, trajectory, on_sample)  # type: ignore[arg-type]

@@ -1,0 +1,275 @@
+"""One trial: the 1 kHz exo loop along the reference, FES every 25 ms, through the supervisor.
+
+Conditions: pd, pd-fes, mpc, mpc-fes. The MPC solves every T_s; its solution takes effect only
+once its measured solve time has passed on the rig clock (in lockstep: that many simulated
+periods later), so computation delay is part of the experiment. Garbage collection is paused
+during the trial. Every sample is recorded, the lead-in too, with its phase.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fesexo.calibration.recruitment import RecruitmentCurve
+from fesexo.calibration.torque_map import TorqueMap
+from fesexo.control.allocation import FesAllocator
+from fesexo.control.mpc import LinearMPC
+from fesexo.control.pd import FesProportional, PDController
+from fesexo.dynamics import PlantParams
+from fesexo.hardware.exo_can import JointState
+from fesexo.loop import ControlLoop, Recording
+from fesexo.protocol import Protocol
+from fesexo.safety import Supervisor
+from fesexo.trial.trajectory import PHASE_TASK, Trajectory
+
+FLAG_SOLVER_FAILED = 1
+FLAG_FES_SATURATED = 2
+
+
+@dataclass
+class SubjectModel:
+    """What calibration knows of the subject, as the controllers use it."""
+
+    plant: PlantParams
+    curves: dict[str, RecruitmentCurve]
+    maps: dict[str, TorqueMap]
+    theta_rest_rad: float
+
+
+@dataclass
+class TrialData:
+    """Every sample of one trial (SI units) and its outcome figures (phase 1 only)."""
+
+    condition: str
+    t: np.ndarray
+    phase: np.ndarray
+    theta: np.ndarray
+    theta_d: np.ndarray
+    theta_dot: np.ndarray
+    tau_exo: np.ndarray
+    tau_fes_cmd: np.ndarray
+    tau_fes_est: np.ndarray
+    pw_biceps: np.ndarray
+    pw_triceps: np.ndarray
+    solve_time: np.ndarray
+    flags: np.ndarray
+    late: np.ndarray
+    status: str = "complete"
+    detail: str = ""
+    wall_s: float = 0.0
+    deadline_misses: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def rms_error_deg(self) -> float:
+        task = self.phase == PHASE_TASK
+        return (
+            math.degrees(float(np.sqrt(np.mean((self.theta[task] - self.theta_d[task]) ** 2))))
+            if task.any()
+            else math.nan
+        )
+
+    @property
+    def mean_sq_tau_exo(self) -> float:
+        task = self.phase == PHASE_TASK
+        return float(np.mean(self.tau_exo[task] ** 2)) if task.any() else math.nan
+
+    def head(self, n: int) -> TrialData:
+        arrays = {k: getattr(self, k)[:n] for k in ARRAYS}
+        return TrialData(
+            self.condition,
+            **arrays,
+            status=self.status,
+            detail=self.detail,
+            wall_s=self.wall_s,
+            deadline_misses=self.deadline_misses,
+        )
+
+
+ARRAYS = (
+    "t",
+    "phase",
+    "theta",
+    "theta_d",
+    "theta_dot",
+    "tau_exo",
+    "tau_fes_cmd",
+    "tau_fes_est",
+    "pw_biceps",
+    "pw_triceps",
+    "solve_time",
+    "flags",
+    "late",
+)
+UNITS = {
+    "t": "s",
+    "phase": "",
+    "theta": "rad",
+    "theta_d": "rad",
+    "theta_dot": "rad/s",
+    "tau_exo": "N*m",
+    "tau_fes_cmd": "N*m",
+    "tau_fes_est": "N*m",
+    "pw_biceps": "s",
+    "pw_triceps": "s",
+    "solve_time": "s",
+    "flags": "",
+    "late": "s",
+}
+
+
+class _Lookup:
+    """R(θ) of both muscles on a fine angle grid, so the 1 kHz loop never calls the GP."""
+
+    def __init__(self, maps: dict[str, TorqueMap], lo_rad: float, hi_rad: float) -> None:
+        self.grid = np.linspace(lo_rad, hi_rad, 600)
+        self.bi = np.asarray(maps["biceps"].predict(self.grid))
+        self.tri = np.asarray(maps["triceps"].predict(self.grid))
+
+    def __call__(self, theta_rad: float) -> tuple[float, float]:
+        return float(np.interp(theta_rad, self.grid, self.bi)), float(
+            np.interp(theta_rad, self.grid, self.tri)
+        )
+
+
+def run_trial(
+    protocol: Protocol,
+    supervisor: Supervisor,
+    loop: ControlLoop,
+    condition: str,
+    model: SubjectModel,
+    trajectory: Trajectory,
+    on_sample: Callable[[int, TrialData], None] | None = None,
+) -> TrialData:
+    """Run one trial; on a safety stop the partial data are marked aborted and the stop re-raised
+    with the data attached as ``exc.trial``."""
+    c = protocol.control
+    dt = c.loop_period_s
+    ref = trajectory.sample(1.0 / dt)
+    n = len(ref["t"])
+
+    def zeros() -> np.ndarray:
+        return np.zeros(n)
+
+    data = TrialData(condition, t=ref["t"], phase=ref["phase"], theta=zeros(), theta_d=ref["theta_d"],
+                     theta_dot=zeros(), tau_exo=zeros(), tau_fes_cmd=zeros(), tau_fes_est=zeros(),
+                     pw_biceps=zeros(), pw_triceps=zeros(), solve_time=zeros(),
+                     flags=np.zeros(n, dtype=np.int8), late=zeros())  # fmt: skip
+    s = protocol.safety
+    lookup = _Lookup(model.maps, s.joint_min_rad, s.joint_max_rad)
+    fes = condition.endswith("fes")
+    pd = PDController(c.pd.kp, c.pd.kd, s.exo_torque_max_nm)
+    fes_p = FesProportional(c.kp_fes)
+    alloc = FesAllocator(c.allocation.c1, c.allocation.c2, c.allocation.c3, c.allocation.max_iterations)
+    mpc = LinearMPC(model.plant, c.mpc, with_fes=fes) if condition.startswith("mpc") else None
+    mpc_every = max(1, round(c.mpc.sample_time_s / dt))
+    horizon_index = np.minimum(np.arange(c.mpc.horizon + 1) * mpc_every, n - 1)
+    r_bi_ref, r_tri_ref = (
+        np.interp(ref["theta_d"], lookup.grid, lookup.bi),
+        np.interp(ref["theta_d"], lookup.grid, lookup.tri),
+    )
+    fes_every = max(1, round(c.fes_update_period_s / dt))
+    state_cell: dict[str, float] = {
+        "tau_exo": 0.0,
+        "tau_fes": 0.0,
+        "pending_exo": 0.0,
+        "pending_fes": 0.0,
+        "ready_k": -1,
+        "alpha_bi": 0.0,
+        "alpha_tri": 0.0,
+    }
+
+    def torque(t: float, st: JointState) -> float:
+        k = min(round(t / dt), n - 1)
+        data.theta[k], data.theta_dot[k] = st.theta_rad, st.theta_dot_rad_s
+        if mpc is None:
+            tau = pd(st.theta_rad, st.theta_dot_rad_s, float(ref["theta_d"][k]))
+            if fes and k % fes_every == 0:
+                r_bi, r_tri = lookup(st.theta_rad)
+                state_cell["tau_fes"] = fes_p(st.theta_rad, float(ref["theta_d"][k]), r_tri, r_bi)
+        else:
+            if k % mpc_every == 0:
+                idx = np.minimum(k + horizon_index, n - 1)
+                res = mpc.solve(
+                    st.theta_rad,
+                    st.theta_dot_rad_s,
+                    ref["theta_d"][idx],
+                    ref["theta_dot_d"][idx],
+                    r_tri_ref[idx[1:]],
+                    r_bi_ref[idx[1:]],
+                )
+                data.solve_time[k] = res.solve_time_s
+                if not res.success:
+                    data.flags[k] |= FLAG_SOLVER_FAILED
+                state_cell["pending_exo"], state_cell["pending_fes"] = res.tau_exo_nm, res.tau_fes_nm
+                state_cell["ready_k"] = k + max(1, math.ceil(res.solve_time_s / dt))
+            if k >= state_cell["ready_k"] >= 0:
+                state_cell["tau_exo"], state_cell["tau_fes"] = (
+                    state_cell["pending_exo"],
+                    state_cell["pending_fes"],
+                )
+                state_cell["ready_k"] = -1
+            tau = state_cell["tau_exo"]
+        data.tau_exo[k] = st.tau_exo_nm
+        data.tau_fes_cmd[k] = state_cell["tau_fes"] if fes else 0.0
+        r_bi, r_tri = lookup(st.theta_rad)
+        data.tau_fes_est[k] = r_bi * state_cell["alpha_bi"] + r_tri * state_cell["alpha_tri"]
+        if on_sample is not None and k % 100 == 0:
+            on_sample(k, data)
+        return tau
+
+    def pulses(t: float, st: JointState) -> dict[str, float]:
+        if not fes:
+            return {"biceps": 0.0, "triceps": 0.0}
+        r_bi, r_tri = lookup(st.theta_rad)
+        alpha = alloc(r_bi, r_tri, state_cell["tau_fes"])
+        state_cell["alpha_bi"], state_cell["alpha_tri"] = float(alpha[0]), float(alpha[1])
+        if (
+            abs(r_bi * alpha[0] + r_tri * alpha[1] - state_cell["tau_fes"])
+            > 0.02 * abs(state_cell["tau_fes"]) + 1e-3
+        ):
+            k = min(round(t / dt), n - 1)
+            data.flags[k] |= FLAG_FES_SATURATED
+        return {
+            m: float(model.curves[m].inverse(a)) for m, a in zip(("biceps", "triceps"), alpha, strict=True)
+        }
+
+    recording = Recording.empty(n)
+    start = time.perf_counter()
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        loop.run(n * dt, torque, pulses, into=recording)
+    except BaseException as exc:
+        done = loop.samples_done
+        data = _fill(data, recording).head(done)
+        data.status, data.detail, data.wall_s = "aborted", str(exc), time.perf_counter() - start
+        data.deadline_misses = supervisor.deadline_misses
+        exc.trial = data  # type: ignore[attr-defined]
+        raise
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    supervisor.set_pulse_widths({"biceps": 0.0, "triceps": 0.0})  # the trial is over: no stimulation after it
+    data = _fill(data, recording)
+    data.wall_s = time.perf_counter() - start
+    data.deadline_misses = supervisor.deadline_misses
+    return data
+
+
+def _fill(data: TrialData, rec: Recording) -> TrialData:
+    n = len(data.t)
+    data.tau_exo[:] = rec.tau_exo[:n]
+    data.theta[:] = rec.theta[:n]
+    data.theta_dot[:] = rec.theta_dot[:n]
+    data.pw_biceps[:] = rec.pw_biceps[:n]
+    data.pw_triceps[:] = rec.pw_triceps[:n]
+    data.late[:] = rec.late_s[:n]
+    return data

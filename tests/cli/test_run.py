@@ -1,0 +1,135 @@
+"""`fesexo run`: refuses an uncalibrated subject; a full 20-trial session; resumes after kills."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import h5py
+import pytest
+from typer.testing import CliRunner
+
+from fesexo.cli import app
+from tests.conftest import SUBJECTS
+
+pytestmark = pytest.mark.slow
+
+
+def _copy(calibrated: dict[str, tuple[dict[str, Any], Path]], subject: str, dest: Path) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy(calibrated[subject][1], dest / f"{subject}.h5")
+    return dest
+
+
+def _trials(path: Path) -> list[tuple[str, str, int]]:
+    with h5py.File(path, "r") as f:
+        if "trials" not in f:
+            return []
+        return [
+            (str(g.attrs["condition"]), str(g.attrs["status"]), int(g.attrs["schedule_index"]))
+            for _, g in sorted(f["trials"].items())
+        ]
+
+
+def test_run_refuses_an_uncalibrated_subject_naming_the_step(tmp_path: Path) -> None:
+    runner = CliRunner()
+    assert (
+        runner.invoke(
+            app, ["calibrate", "--subject", "S31", "--sessions", str(tmp_path), "--yes", "--step", "gravity"]
+        ).exit_code
+        == 0
+    )
+    result = runner.invoke(app, ["run", "--subject", "S31", "--sessions", str(tmp_path), "--yes"])
+    assert result.exit_code == 2
+    assert "missing recruitment" in result.output
+
+
+def test_a_full_twenty_trial_session_completes(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    subject = SUBJECTS[1]
+    sessions = _copy(calibrated, subject, tmp_path)
+    result = CliRunner().invoke(app, ["run", "--subject", subject, "--sessions", str(sessions), "--yes"])
+    assert result.exit_code == 0, result.output[-3000:]
+    assert "rest break" in result.output
+    trials = _trials(sessions / f"{subject}.h5")
+    assert len(trials) == 20 and all(s == "complete" for _, s, _ in trials)
+    assert sorted(i for _, _, i in trials) == list(range(20))
+    shown = CliRunner().invoke(app, ["session", "show", subject, "--sessions", str(sessions)])
+    assert "mpc-fes" in shown.output and "trials: 20" in shown.output
+    again = CliRunner().invoke(app, ["run", "--subject", subject, "--sessions", str(sessions), "--yes"])
+    assert "every scheduled trial is complete" in again.output
+
+
+def test_next_trial_of_one_condition(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    subject = SUBJECTS[2]
+    sessions = _copy(calibrated, subject, tmp_path)
+    result = CliRunner().invoke(
+        app, ["run", "--subject", subject, "--sessions", str(sessions), "--condition", "mpc-fes"]
+    )
+    assert result.exit_code == 0, result.output[-3000:]
+    assert [c for c, _, _ in _trials(sessions / f"{subject}.h5")] == ["mpc-fes"]
+
+
+def _start(subject: str, sessions: Path) -> subprocess.Popen[str]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "fesexo", "run", "--subject", subject, "--sessions", str(sessions), "--yes"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+
+
+def _wait_for(proc: subprocess.Popen[str], text: str) -> None:
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 300
+    for line in proc.stdout:
+        if text in line:
+            return
+        assert time.monotonic() < deadline
+    raise AssertionError(f"{text!r} never appeared")
+
+
+def test_killed_between_and_during_trials_it_resumes(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    subject = SUBJECTS[3]
+    sessions = _copy(calibrated, subject, tmp_path)
+    path = sessions / f"{subject}.h5"
+    # SIGKILL right after a trial was written: nothing is lost
+    proc = _start(subject, sessions)
+    _wait_for(proc, "trial 2/20 (")
+    proc.kill()
+    proc.wait(timeout=30)
+    done = _trials(path)
+    assert len(done) >= 2 and all(s == "complete" for _, s, _ in done)
+    # SIGINT in the middle of a trial: safe state, exit 130, the partial trial kept as aborted
+    proc = _start(subject, sessions)
+    _wait_for(proc, f"trial {len(done) + 1}/20 (")
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130
+    after = _trials(path)
+    aborted = [t for t in after if t[1] == "aborted"]
+    assert aborted and after[: len(done)] == done
+    with h5py.File(path, "r") as f:
+        last = f["trials"][sorted(f["trials"])[-1]]
+        assert last.attrs["status"] == "aborted" and 0 < last["t"].shape[0] < 13_001
+    # the rerun runs the aborted slot again
+    result = CliRunner().invoke(
+        app, ["run", "--subject", subject, "--sessions", str(sessions), "--yes", "--trials", "1"]
+    )
+    assert result.exit_code == 0, result.output[-2000:]
+    final = _trials(path)
+    assert final[-1][2] == aborted[-1][2] and final[-1][1] == "complete"

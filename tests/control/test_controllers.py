@@ -1,0 +1,78 @@
+"""Controllers in isolation: PD signs and limits, FES clipping, allocation accuracy and saturation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fesexo.control.allocation import FesAllocator
+from fesexo.control.mpc import LinearMPC
+from fesexo.control.pd import FesProportional, PDController
+from fesexo.dynamics import PlantParams, rk4_step
+from fesexo.protocol import Protocol
+
+
+def test_pd_pushes_toward_the_reference_and_saturates() -> None:
+    pd = PDController(125.0, 1.75, 8.0)
+    assert pd(0.0, 0.0, 0.01) == pytest.approx(1.25)
+    assert pd(0.0, 1.0, 0.0) == pytest.approx(-1.75)
+    assert pd(0.0, 0.0, 1.0) == 8.0 and pd(0.0, 0.0, -1.0) == -8.0
+
+
+def test_fes_p_control_is_clipped_to_what_the_muscles_can_give() -> None:
+    fes = FesProportional(40.0)
+    assert fes(0.0, 0.01, -0.5, 2.0) == pytest.approx(0.4)
+    assert fes(0.0, 1.0, -0.5, 2.0) == 2.0
+    assert fes(0.0, -1.0, -0.5, 2.0) == -0.5
+
+
+@settings(max_examples=200, deadline=None)
+@given(r_bi=st.floats(0.3, 3.0), r_tri=st.floats(-2.0, -0.3), fraction=st.floats(-0.98, 0.98))
+def test_allocation_reproduces_a_feasible_fes_torque_within_2_percent(
+    r_bi: float, r_tri: float, fraction: float
+) -> None:
+    tau = fraction * (r_bi if fraction > 0 else -r_tri)
+    alpha = FesAllocator(1.0, 1500.0, 5000.0)(r_bi, r_tri, tau)
+    assert np.all((alpha >= 0) & (alpha <= 1))
+    assert r_bi * alpha[0] + r_tri * alpha[1] == pytest.approx(tau, rel=0.02, abs=2e-3)
+
+
+@pytest.mark.parametrize("tau", [5.0, -5.0])
+def test_allocation_saturates_cleanly_when_infeasible(tau: float) -> None:
+    alpha = FesAllocator(1.0, 1500.0, 5000.0)(2.0, -1.0, tau)
+    assert alpha.tolist() == ([1.0, 0.0] if tau > 0 else [0.0, 1.0])
+
+
+def test_allocation_warm_starts_from_the_last_activation() -> None:
+    alloc = FesAllocator(1.0, 1500.0, 5000.0)
+    first = alloc(2.0, -1.0, 1.0).copy()
+    assert np.allclose(alloc.alpha, first)
+    again = alloc(2.0, -1.0, 1.0)
+    assert np.allclose(again, first, atol=1e-6)
+
+
+@pytest.mark.parametrize("solver", ["qrqp", "ipopt"])
+def test_mpc_tracks_a_step_on_its_own_model_within_limits(protocol: Protocol, solver: str) -> None:
+    import dataclasses
+
+    plant = PlantParams(0.1, 2.5, -0.7, 0.18, 0.039)
+    mpc = LinearMPC(plant, dataclasses.replace(protocol.control.mpc, solver=solver), with_fes=False)
+    n = protocol.control.mpc.horizon
+    theta, theta_dot, target = -0.7, 0.0, -0.4
+    for _ in range(150):
+        res = mpc.solve(theta, theta_dot, np.full(n + 1, target), np.zeros(n + 1), np.zeros(n), np.zeros(n))
+        assert abs(res.tau_exo_nm) <= protocol.control.mpc.tau_exo_max_nm + 1e-6
+        assert res.tau_fes_nm == pytest.approx(0.0, abs=1e-9)
+        for _ in range(10):
+            theta, theta_dot = rk4_step(theta, theta_dot, res.tau_exo_nm, 0.0, plant, 1e-3)
+    assert theta == pytest.approx(target, abs=2e-3)
+
+
+def test_mpc_fes_keeps_fes_within_the_torque_map_bounds(protocol: Protocol) -> None:
+    plant = PlantParams(0.1, 2.5, -0.7, 0.18, 0.039)
+    mpc = LinearMPC(plant, protocol.control.mpc, with_fes=True)
+    n = protocol.control.mpc.horizon
+    res = mpc.solve(-0.7, 0.0, np.full(n + 1, 0.0), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9))
+    assert -0.4 - 1e-6 <= res.tau_fes_nm <= 0.9 + 1e-6

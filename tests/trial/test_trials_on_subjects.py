@@ -1,0 +1,88 @@
+"""The four controllers on five virtual subjects (lockstep simulated rig, calibrated through the CLI)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fesexo.calibration.procedures import CalibrationRig
+from fesexo.hardware.connect import open_devices
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.protocol import CONDITIONS, Protocol
+from fesexo.safety import supervise
+from fesexo.trial.model import load_subject_model
+from fesexo.trial.runner import TrialData, run_trial
+from fesexo.trial.trajectory import load_trajectory
+from tests.conftest import SUBJECTS
+
+pytestmark = pytest.mark.slow
+
+
+def run_conditions(
+    protocol: Protocol, subject: str, path: Path, conditions: tuple[str, ...]
+) -> dict[str, TrialData]:
+    model = load_subject_model(path, subject, protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    out = {}
+    with SimulatedRig(protocol, subject) as rig:
+        devices = open_devices(protocol, rig)
+        sup = supervise(protocol, devices)
+        sup.arm(protocol.stimulation.frequency_hz)
+        cal = CalibrationRig(protocol, sup, paced=False)
+        for condition in conditions:
+            cal.move(model.theta_rest_rad, 2.0)
+            cal.hold(0.5)
+            rig.body.start_trial()
+            out[condition] = run_trial(protocol, sup, cal.loop, condition, model, trajectory)
+            rig.rest(protocol.schedule.inter_trial_rest_s)
+        sup.release()
+        devices.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def trials(
+    protocol: Protocol, calibrated: dict[str, tuple[dict[str, Any], Path]]
+) -> dict[str, dict[str, TrialData]]:
+    return {s: run_conditions(protocol, s, calibrated[s][1], CONDITIONS) for s in SUBJECTS}
+
+
+@pytest.mark.parametrize("subject", SUBJECTS)
+@pytest.mark.parametrize("condition", CONDITIONS)
+def test_every_controller_tracks_the_cup_trajectory(
+    trials: dict[str, dict[str, TrialData]], subject: str, condition: str
+) -> None:
+    data = trials[subject][condition]
+    limit = 3.0 if condition.startswith("pd") else 4.0
+    assert data.status == "complete"
+    assert data.rms_error_deg < limit
+    assert len(data.t) == 13_001  # every sample recorded, lead-in included
+    assert set(data.phase.tolist()) == {0, 1}
+
+
+@pytest.mark.parametrize("subject", SUBJECTS)
+def test_with_fes_the_exoskeleton_works_less(trials: dict[str, dict[str, TrialData]], subject: str) -> None:
+    t = trials[subject]
+    assert t["pd-fes"].mean_sq_tau_exo < t["pd"].mean_sq_tau_exo
+    assert t["mpc-fes"].mean_sq_tau_exo < t["mpc"].mean_sq_tau_exo
+    assert t["pd"].pw_biceps.max() == 0.0 and t["pd-fes"].pw_biceps.max() > 0.0
+
+
+def test_ipopt_and_the_default_solver_track_alike(
+    protocol: Protocol,
+    calibrated: dict[str, tuple[dict[str, Any], Path]],
+    trials: dict[str, dict[str, TrialData]],
+) -> None:
+    subject = SUBJECTS[0]
+    ipopt = dataclasses.replace(
+        protocol,
+        control=dataclasses.replace(
+            protocol.control, mpc=dataclasses.replace(protocol.control.mpc, solver="ipopt")
+        ),
+    )
+    result = run_conditions(ipopt, subject, calibrated[subject][1], ("mpc-fes",))["mpc-fes"]
+    default = trials[subject]["mpc-fes"]
+    assert result.rms_error_deg == pytest.approx(default.rms_error_deg, rel=0.05, abs=0.02)
