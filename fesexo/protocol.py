@@ -94,6 +94,7 @@ class RecruitmentCalibration:
 
 @dataclass(frozen=True)
 class TorqueMapCalibration:
+    rest_before_s: float
     angles_rad: tuple[float, ...]
     passes: int
     move_s: float
@@ -494,6 +495,7 @@ def _read_calibration(s: _Section, safety: Safety) -> Calibration:
     _check(a_max > a_min, s.file, f"{t.path}.angle_max_deg", a_max, f"greater than angle_min_deg ({a_min:g})")
     count = t.integer("angle_count", 3, 50)
     tmap = TorqueMapCalibration(
+        rest_before_s=t.number("rest_before_s", "s", 0, 1800),
         angles_rad=tuple(deg_to_rad(a_min + (a_max - a_min) * i / (count - 1)) for i in range(count)),
         passes=t.integer("passes", 1, 10),
         move_s=t.positive("move_s", "s", 60),

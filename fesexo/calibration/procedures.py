@@ -257,6 +257,7 @@ def measure_torque_map(
     theta: dict[str, list[float]] = {m: [] for m in pw_max_s}
     torque: dict[str, list[float]] = {m: [] for m in pw_max_s}
     total = s.passes * len(s.angles_rad)
+    rig.hold(s.rest_before_s, _silence)
     for _ in range(s.passes):
         for angle in rng.permutation(np.array(s.angles_rad)):
             order.append(float(angle))

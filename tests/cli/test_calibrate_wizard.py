@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -73,7 +74,11 @@ def test_interactive_wizard_with_scripted_and_bad_answers(tmp_path: Path) -> Non
         assert f"Step {n}/4" in out
     assert "calibration of S21 complete" in out
     shown = CliRunner().invoke(app, ["session", "show", "S21", "--sessions", str(tmp_path), "--json"])
-    assert '"pw_max_us": 45.0' in shown.output and '"pw_min_us": 30.0' in shown.output
+    recruitment = json.loads(shown.output)["calibration"]["recruitment"]
+    assert recruitment["biceps"]["pw_min_us"] == pytest.approx(25.0)
+    assert recruitment["biceps"]["pw_max_us"] == pytest.approx(45.0)
+    assert recruitment["triceps"]["pw_min_us"] == pytest.approx(30.0)
+    assert recruitment["triceps"]["pw_max_us"] == pytest.approx(50.0)
 
 
 def test_killed_during_recruitment_resumes_there_without_repeating_gravity(tmp_path: Path) -> None:

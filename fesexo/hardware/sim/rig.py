@@ -88,9 +88,13 @@ class SimulatedRig:
         return self.body.time_s if self.clock_mode == "lockstep" else time.monotonic() - self._t0
 
     def rest(self, duration_s: float) -> None:
-        """The subject rests (fatigue recovers); in lockstep simulated time jumps ahead."""
+        """The subject rests (fatigue recovers); in lockstep simulated time jumps ahead.
+
+        A host keeps its stimulator alive through a rest; the jump skips those keep-alive packets,
+        so the device is told it heard them (its watchdog still guards every other silence)."""
         with self.lock:
             self.body.rest(duration_s)
+            self.stimulator.host_kept_alive()
 
     def __enter__(self) -> SimulatedRig:
         self.motor.start()

@@ -113,6 +113,9 @@ class PtyDevice:
     def write(self, frame: bytes) -> None:
         os.write(self.master_fd, frame)
 
+    def host_kept_alive(self) -> None:
+        """The host sent valid keep-alive traffic up to now (used when simulated time jumps)."""
+
     def poll(self) -> None:
         """Housekeeping on the device clock (called often, under the lock)."""
 
@@ -157,6 +160,9 @@ class SimulatedRehaStim2(PtyDevice):
         self._packet = 0
         self._last_init_s = -1e9
         self._reader = sm.FrameReader()
+
+    def host_kept_alive(self) -> None:
+        self.last_valid_s = self.clock()
 
     def _send(self, msg: sm.Message) -> None:
         frame = bytearray(sm.encode(self._packet, msg))
