@@ -281,9 +281,10 @@ class UECU:
                 return None
 
     def _request(self, msg: uecu.HostMessage) -> uecu.Reply:
-        self.link.write(uecu.encode_host(msg))
+        frame = uecu.encode_host(msg)
+        self.link.write(frame)
         self._last_sent = self.clock()
-        kind = uecu.encode_host(msg)[2]
+        kind = frame[2]
         deadline = time.monotonic() + self.ack_timeout_s
         while True:
             reply = self._replies(max(deadline - time.monotonic(), 0.0))
