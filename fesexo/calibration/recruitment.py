@@ -233,7 +233,6 @@ class SequenceAnalysis:
     ramp_pw_s: np.ndarray
     ramp_static_nm: np.ndarray
     ramp_raw_nm: np.ndarray
-    raw_curve: RecruitmentCurve
 
 
 def analyse_sequence(
@@ -247,7 +246,8 @@ def analyse_sequence(
     current_a: float,
     settings: RecruitmentCalibration,
 ) -> SequenceAnalysis:
-    """Time-to-peak from the trains, deconvolution of the ramps, sigmoid fit (and a raw fit to compare)."""
+    """Time-to-peak from the trains, deconvolution of the ramps, sigmoid fit; the raw ramp torque is kept
+    beside the deconvolved one so the two can be compared."""
     dt = float(t_s[1] - t_s[0])
     s = settings
 
@@ -284,5 +284,4 @@ def analyse_sequence(
     curve = RecruitmentCurve(
         pw_min_s, pw_max_s, current_a, time_to_peak, delay, time_to_peak_measured=tps
     ).fit(pw_all, static_all)
-    raw_curve = RecruitmentCurve(pw_min_s, pw_max_s, current_a, time_to_peak, delay).fit(pw_all, raw_all)
-    return SequenceAnalysis(curve, pw_all, static_all, raw_all, raw_curve)
+    return SequenceAnalysis(curve, pw_all, static_all, raw_all)

@@ -12,7 +12,7 @@ import gc
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -64,7 +64,6 @@ class TrialData:
     detail: str = ""
     wall_s: float = 0.0
     deadline_misses: int = 0
-    extra: dict[str, float] = field(default_factory=dict)
 
     @property
     def rms_error_deg(self) -> float:
@@ -188,10 +187,10 @@ def run_trial(
     def torque(t: float, st: JointState) -> float:
         k = min(round(t / dt), n - 1)
         data.theta[k], data.theta_dot[k] = st.theta_rad, st.theta_dot_rad_s
+        r_bi, r_tri = lookup(st.theta_rad)
         if mpc is None:
             tau = pd(st.theta_rad, st.theta_dot_rad_s, float(ref["theta_d"][k]))
             if fes and k % fes_every == 0:
-                r_bi, r_tri = lookup(st.theta_rad)
                 state_cell["tau_fes"] = fes_p(st.theta_rad, float(ref["theta_d"][k]), r_tri, r_bi)
         else:
             if k % mpc_every == 0:
@@ -218,7 +217,6 @@ def run_trial(
             tau = state_cell["tau_exo"]
         data.tau_exo[k] = st.tau_exo_nm
         data.tau_fes_cmd[k] = state_cell["tau_fes"] if fes else 0.0
-        r_bi, r_tri = lookup(st.theta_rad)
         data.tau_fes_est[k] = r_bi * state_cell["alpha_bi"] + r_tri * state_cell["alpha_tri"]
         if on_sample is not None and k % 100 == 0:
             on_sample(k, data)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import can
 
@@ -35,7 +35,6 @@ class MotorFaults:
     error_code: MotorFault = MotorFault.NONE  # report this error from now on
     freeze: bool = False  # the encoder reading stops changing
     jump_rad: float = 0.0  # the next reading is off by this much (an impossible jump)
-    log: list[str] = field(default_factory=list)
 
 
 class SimulatedMotorNode:

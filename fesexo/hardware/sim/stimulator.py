@@ -16,7 +16,7 @@ import threading
 import time
 import tty
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ProtocolError
@@ -70,7 +70,6 @@ class StimulatorFaults:
     silent: bool = False  # stop answering altogether
     drop_acks: int = 0
     garble_next: int = 0  # corrupt the CRC of this many outgoing frames
-    log: list[str] = field(default_factory=list)
 
 
 def open_pty() -> tuple[int, str]:
