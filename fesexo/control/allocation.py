@@ -39,8 +39,26 @@ class FesAllocator:
             method="BFGS",
             options={"maxiter": self.max_iterations, "gtol": 1e-9},
         )
-        self.alpha = np.clip(sol.x, 0.0, 1.0)
+        self.alpha = self._polish(np.clip(sol.x, 0.0, 1.0), r, tau_fes_nm)
         return self.alpha
+
+    def _polish(self, alpha: np.ndarray, r: np.ndarray, tau: float) -> np.ndarray:
+        """The soft box penalty lets the optimum lean slightly outside [0, 1] (an opposing muscle
+        'pulling negative'); clipping that alone loses torque. Keep the clipped activations at their
+        bounds and solve the remaining quadratic c1‖α‖² + c2 (Rα − τ)² exactly over the free ones."""
+        for _ in range(len(alpha)):
+            free = (alpha > 0.0) & (alpha < 1.0)
+            if not free.any():
+                break
+            rf = r[free]
+            rest = tau - float(r[~free] @ alpha[~free])
+            lhs = self.c1 * np.eye(int(free.sum())) + self.c2 * np.outer(rf, rf)
+            solved = np.clip(np.linalg.solve(lhs, self.c2 * rf * rest), 0.0, 1.0)
+            if np.allclose(solved, alpha[free], atol=1e-12):
+                break
+            alpha = alpha.copy()
+            alpha[free] = solved
+        return alpha
 
     def reset(self) -> None:
         self.alpha = np.zeros(2)
