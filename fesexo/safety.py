@@ -257,6 +257,10 @@ class Supervisor:
         except DeviceError as exc:
             raise self.trip("stimulator", str(exc)) from exc
 
+    def begin_trial(self) -> None:
+        """The deadline-miss budget is per trial: start counting afresh."""
+        self.deadline_misses = 0
+
     def deadline_missed(self, late_s: float) -> None:
         self.deadline_misses += 1
         if self.deadline_misses > self.safety.deadline_miss_budget:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import pytest
 from typer.testing import CliRunner
 
 from fesexo import __version__
@@ -34,19 +33,6 @@ def test_python_dash_m_fesexo_runs_the_cli() -> None:
     )
     assert done.returncode == 0
     assert f"fesexo {__version__}" in done.stdout
-
-
-@pytest.mark.parametrize(
-    "argv",
-    [
-        ["report"],
-        ["study", "--subjects", "3"],
-    ],
-)
-def test_commands_not_built_yet_say_so_and_fail(argv: list[str]) -> None:
-    result = runner.invoke(app, argv)
-    assert result.exit_code == 1
-    assert "not available yet" in result.output
 
 
 def test_unknown_command_is_a_usage_error() -> None:

@@ -9,10 +9,12 @@ import typer
 from fesexo import __version__
 from fesexo.cli import calibrate as calibrate_cli
 from fesexo.cli import protocol as protocol_cli
+from fesexo.cli import report as report_cli
 from fesexo.cli import rig as rig_cli
 from fesexo.cli import run as run_cli
 from fesexo.cli import session as session_cli
-from fesexo.cli.ui import not_available, options
+from fesexo.cli import study as study_cli
+from fesexo.cli.ui import options
 
 app = typer.Typer(
     name="fesexo",
@@ -45,16 +47,8 @@ app.command("calibrate")(calibrate_cli.calibrate)
 app.command("run")(run_cli.run)
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def report() -> None:
-    """Summarize sessions: squared torque, RMS error, statistics, figures (not available yet)."""
-    not_available("report", 6, "the report")
-
-
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def study() -> None:
-    """Run a whole virtual study on the simulated rig, then report (not available yet)."""
-    not_available("study", 6, "the unattended virtual study")
+app.command("report")(report_cli.report)
+app.command("study")(study_cli.study)
 
 
 app.add_typer(rig_cli.app, name="rig")

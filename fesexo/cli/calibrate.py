@@ -392,10 +392,9 @@ def calibrate(
     redo: Annotated[bool, typer.Option("--redo", help="Repeat the --step even if it is done.")] = False,
 ) -> None:
     """Calibrate a subject step by step: details, gravity model, recruitment curves, torque map."""
-    run_calibration(subject, protocol_file, sessions, yes, step, redo)
+    guarded(run_calibration)(subject, protocol_file, sessions, yes, step, redo)
 
 
-@guarded
 def run_calibration(
     subject: str, protocol_file: Path | None, sessions: Path, yes: bool, step: str | None, redo: bool
 ) -> None:

@@ -41,7 +41,7 @@ def _read_state(f: h5py.File) -> tuple[list[str], dict[int, str]]:
     return schedule, status
 
 
-def _write_trial(
+def write_trial(
     store: SessionStore, attempt: int, slot: int, data: TrialData, events: list[tuple[float, str, str]]
 ) -> None:
     def write(f: h5py.File) -> None:
@@ -82,10 +82,9 @@ def run(
     yes: Annotated[bool, typer.Option("--yes", help="Confirm rest breaks automatically.")] = False,
 ) -> None:
     """Run the randomized trials of a calibrated subject (or the next trial of one condition)."""
-    run_trials(subject, condition, trials, sessions, protocol_file, realtime, yes)
+    guarded(run_trials)(subject, condition, trials, sessions, protocol_file, realtime, yes)
 
 
-@guarded
 def run_trials(
     subject: str,
     condition: str | None,
@@ -163,14 +162,14 @@ def run_trials(
                 partial = getattr(exc, "trial", None)
                 if partial is not None:
                     new = [(e.time_s, e.kind, e.detail) for e in sup.events[written:]]
-                    _write_trial(store, attempts, slot, partial, new)
+                    write_trial(store, attempts, slot, partial, new)
                     console.print(
                         f"[red]{header} aborted[/] after {len(partial.t) / 1000:.1f} s; kept as aborted"
                     )
                 raise
             new = [(e.time_s, e.kind, e.detail) for e in sup.events[written:]]
             written = len(sup.events)
-            _write_trial(store, attempts, slot, data, new)
+            write_trial(store, attempts, slot, data, new)
             status[slot] = "complete"
             console.print(
                 f"{header}: RMS error {data.rms_error_deg:.2f}°, "

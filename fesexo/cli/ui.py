@@ -48,12 +48,3 @@ def guarded(func: Callable[P, R]) -> Callable[P, R]:
             raise typer.Exit(exc.exit_code) from None
 
     return wrapper
-
-
-def not_available(command: str, issue: int, what: str) -> None:
-    """Say plainly that a command is not built yet (exit 1), rather than pretend."""
-    err_console.print(
-        f"[bold yellow]fesexo {command} is not available yet[/]: {what} is planned (issue #{issue}).",
-        highlight=False,
-    )
-    raise typer.Exit(1)

@@ -30,6 +30,7 @@ def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices
     """Drivers for the protocol's rig; with a SimulatedRig, its CAN channel, pty and clock."""
     rig = protocol.rig
     exo_rig, port, clock = rig.exo, rig.stimulator.port, time.monotonic
+    wait_for_updates = False  # on the wall clock, pulse-width acks are checked without blocking the loop
     reply_timeout_s = protocol.safety.can_reply_timeout_s
     ack_timeout_s = protocol.safety.stimulator_ack_timeout_s
     if rig.kind == "sim":
@@ -47,12 +48,19 @@ def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices
             # that never comes is still caught, after LOCKSTEP_TIMEOUT_S of wall time.
             reply_timeout_s = max(reply_timeout_s, LOCKSTEP_TIMEOUT_S)
             ack_timeout_s = max(ack_timeout_s, LOCKSTEP_TIMEOUT_S)
+            # ... and a device answers in no simulated time: waiting for each update's ack makes the
+            # update take effect before the next step, so lockstep runs stay deterministic
+            wait_for_updates = True
     exo = ExoDrive(exo_rig, reply_timeout_s)
     stim: Stimulator
     if rig.stimulator.kind == "uecu":
-        stim = UECU(port, rig.stimulator.baudrate, ack_timeout_s, clock=clock)
+        stim = UECU(
+            port, rig.stimulator.baudrate, ack_timeout_s, clock=clock, wait_for_updates=wait_for_updates
+        )
     else:
-        stim = RehaStim2(port, rig.stimulator.baudrate, ack_timeout_s, clock=clock)
+        stim = RehaStim2(
+            port, rig.stimulator.baudrate, ack_timeout_s, clock=clock, wait_for_updates=wait_for_updates
+        )
     exo.open()
     try:
         stim.open()

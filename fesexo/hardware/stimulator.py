@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import select
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Protocol as Interface
 
@@ -110,11 +111,14 @@ class RehaStim2:
         serial_port: serial.Serial | None = None,
         handshake_timeout_s: float = 1.5,
         clock: Callable[[], float] = time.monotonic,
+        wait_for_updates: bool = False,
     ) -> None:
         self.link = SerialLink(port, baudrate, serial.PARITY_EVEN, serial_port)
         self.clock = clock  # the rig's clock: wall time, or simulated time in lockstep
         self.ack_timeout_s = ack_timeout_s
         self.handshake_timeout_s = handshake_timeout_s
+        self.wait_for_updates = wait_for_updates
+        self._awaiting: deque[tuple[sm.Command, float]] = deque()  # acks still due, with deadlines
         self._reader = sm.FrameReader()
         self._packet = 0
         self._last_sent = 0.0
@@ -150,22 +154,34 @@ class RehaStim2:
             if time.monotonic() >= deadline:
                 return None
 
-    def _await_ack(self, command: sm.Command) -> None:
-        deadline = time.monotonic() + self.ack_timeout_s
-        while True:
-            msg = self._receive(max(deadline - time.monotonic(), 0.0))
+    def _expect(self, command: sm.Command) -> None:
+        self._awaiting.append((command, time.monotonic() + self.ack_timeout_s))
+
+    def _settle(self, block: bool) -> None:
+        """Match arriving acks to those due, in order; with block, wait until none is due.
+        An ack overdue, a refusal or an error packet raises."""
+        while self._awaiting:
+            command, deadline = self._awaiting[0]
+            msg = self._receive(max(deadline - time.monotonic(), 0.0) if block else 0.0)
             if msg is None:
+                if time.monotonic() < deadline and not block:
+                    return
+                self._awaiting.clear()  # after a lost ack the link's state is unknown: owe nothing more
                 raise DeviceError(
                     f"stimulator did not acknowledge {command.name} within {self.ack_timeout_s * 1e3:.0f} ms",
                     hint="check the stimulator link",
                 )
             if isinstance(msg, sm.Ack) and msg.command == command:
+                self._awaiting.popleft()
                 if msg.result != sm.AckResult.OK:
                     raise DeviceError(
                         f"stimulator refused {command.name}: {msg.result.name.lower()}",
                         hint="check pulse width, current and mode against the device limits",
                     )
-                return
+
+    def _await_ack(self, command: sm.Command) -> None:
+        self._expect(command)
+        self._settle(block=True)
 
     def _handshake(self) -> None:
         deadline = time.monotonic() + self.handshake_timeout_s
@@ -203,8 +219,12 @@ class RehaStim2:
         for muscle, _ch in sorted(self.channels.items(), key=lambda kv: kv[1]):
             pw = self._pw_us(pw_s.get(muscle, 0.0))
             pulses.append(sm.ChannelPulse(0, pw, self._current_ma(muscle) if pw else 0))
+        self._settle(block=False)  # the previous update's ack, if it has come (late ones raise)
         self._send(sm.StartChannelListMode(tuple(pulses)))
-        self._await_ack(sm.Command.START_CHANNEL_LIST_MODE_ACK)
+        if self.wait_for_updates:
+            self._await_ack(sm.Command.START_CHANNEL_LIST_MODE_ACK)
+        else:
+            self._expect(sm.Command.START_CHANNEL_LIST_MODE_ACK)  # checked without blocking the loop
         self.running = True
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
@@ -215,12 +235,16 @@ class RehaStim2:
         """Send a Watchdog packet if nothing went out recently; check for unsolicited errors."""
         if self.clock() - self._last_sent >= KEEPALIVE_S:
             self._send(sm.Watchdog())
-        self._receive(0.0)
+        if self._awaiting:
+            self._settle(block=False)
+        else:
+            self._receive(0.0)
 
     def stop(self) -> None:
         self.running = False
+        self._awaiting.clear()  # stopping: only the stop's own ack matters now
         self._send(sm.StopChannelListMode())
-        self._await_ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK)
+        self._await_ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK)  # also settles any update still due
 
     def close(self) -> None:
         self.link.close()
@@ -242,10 +266,13 @@ class UECU:
         ack_timeout_s: float,
         serial_port: serial.Serial | None = None,
         clock: Callable[[], float] = time.monotonic,
+        wait_for_updates: bool = False,
     ) -> None:
         self.link = SerialLink(port, baudrate, serial.PARITY_NONE, serial_port)
         self.clock = clock
         self.ack_timeout_s = ack_timeout_s
+        self.wait_for_updates = wait_for_updates
+        self._awaiting: deque[tuple[int, str, float]] = deque()  # (reply type, what, deadline) still due
         self._buf = bytearray()
         self._last_sent = 0.0
         self.channels: dict[str, int] = {}
@@ -280,26 +307,43 @@ class UECU:
             if time.monotonic() >= deadline:
                 return None
 
-    def _request(self, msg: uecu.HostMessage) -> uecu.Reply:
+    def _post(self, msg: uecu.HostMessage) -> None:
+        """Send a request and note the reply it is owed."""
         frame = uecu.encode_host(msg)
         self.link.write(frame)
         self._last_sent = self.clock()
-        kind = frame[2]
-        deadline = time.monotonic() + self.ack_timeout_s
-        while True:
-            reply = self._replies(max(deadline - time.monotonic(), 0.0))
+        self._awaiting.append((frame[2], type(msg).__name__, time.monotonic() + self.ack_timeout_s))
+
+    def _settle(self, block: bool) -> uecu.Reply | None:
+        """Match arriving replies to those owed, in order; with block, wait until none is owed.
+        Returns the last reply matched; an overdue reply or a refusal raises."""
+        last = None
+        while self._awaiting:
+            kind, what, deadline = self._awaiting[0]
+            reply = self._replies(max(deadline - time.monotonic(), 0.0) if block else 0.0)
             if reply is None:
+                if time.monotonic() < deadline and not block:
+                    return last
+                self._awaiting.clear()  # after a lost reply the link's state is unknown: owe nothing more
                 raise DeviceError(
-                    f"UECU did not answer {type(msg).__name__} within {self.ack_timeout_s * 1e3:.0f} ms",
+                    f"UECU did not answer {what} within {self.ack_timeout_s * 1e3:.0f} ms",
                     hint="check the UECU's serial link and power",
                 )
             if int(reply.type) == kind:
+                self._awaiting.popleft()
                 if reply.status != 0:
                     raise DeviceError(
-                        f"UECU refused {type(msg).__name__} (status {reply.status})",
+                        f"UECU refused {what} (status {reply.status})",
                         hint="check pulse width and amplitude against the channel limits",
                     )
-                return reply
+                last = reply
+        return last
+
+    def _request(self, msg: uecu.HostMessage) -> uecu.Reply:
+        self._post(msg)
+        reply = self._settle(block=True)
+        assert reply is not None  # _settle(block=True) returns only once this request is answered
+        return reply
 
     def _amplitude_ma(self, muscle: str) -> int:
         return round(self.current_a[muscle] * 1e3)
@@ -324,10 +368,13 @@ class UECU:
         self._request(uecu.Sync(UECU_SYNC))
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> None:
+        self._settle(block=False)  # replies to the previous update, if they have come (late ones raise)
         for muscle, event in self.events.items():
-            self._request(
+            self._post(
                 uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
             )
+        if self.wait_for_updates:
+            self._settle(block=True)
         self.running = True
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
@@ -339,10 +386,12 @@ class UECU:
     def keep_alive(self) -> None:
         """The UECU has no host watchdog; re-sending the sync keeps the link checked."""
         if self.clock() - self._last_sent >= KEEPALIVE_S:
-            self._request(uecu.Sync(UECU_SYNC))
+            self._post(uecu.Sync(UECU_SYNC))
+        self._settle(block=bool(self.wait_for_updates))
 
     def stop(self) -> None:
         self.running = False
+        self._awaiting.clear()  # stopping: only the halt's own reply matters now
         self._request(uecu.Halt(0))
 
     def close(self) -> None:

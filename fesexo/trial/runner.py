@@ -1,9 +1,11 @@
 """One trial: the 1 kHz exo loop along the reference, FES every 25 ms, through the supervisor.
 
-Conditions: pd, pd-fes, mpc, mpc-fes. The MPC solves every T_s; its solution takes effect only
-once its measured solve time has passed on the rig clock (in lockstep: that many simulated
-periods later), so computation delay is part of the experiment. Garbage collection is paused
-during the trial. Every sample is recorded, the lead-in too, with its phase.
+Conditions: pd, pd-fes, mpc, mpc-fes. The MPC solves every T_s (fesexo.trial.solver): its
+solution takes effect only once its solve time has passed on the rig clock — in lockstep that
+many simulated periods later, on the wall clock when the worker process answers — so computation
+delay is part of the experiment, and a tick that finds the solver busy is skipped and flagged.
+Garbage collection is paused during the trial. Every sample is recorded, the lead-in too, with
+its phase.
 """
 
 from __future__ import annotations
@@ -19,17 +21,18 @@ import numpy as np
 from fesexo.calibration.recruitment import RecruitmentCurve
 from fesexo.calibration.torque_map import TorqueMap
 from fesexo.control.allocation import FesAllocator
-from fesexo.control.mpc import LinearMPC
 from fesexo.control.pd import FesProportional, PDController
 from fesexo.dynamics import PlantParams
 from fesexo.hardware.exo_can import JointState
 from fesexo.loop import ControlLoop, Recording
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor
+from fesexo.trial.solver import InlineSolver, ProcessSolver, wait_ready
 from fesexo.trial.trajectory import PHASE_TASK, Trajectory
 
 FLAG_SOLVER_FAILED = 1
 FLAG_FES_SATURATED = 2
+FLAG_SOLVER_BUSY = 4  # an MPC tick skipped because the previous solve had not finished
 
 
 @dataclass
@@ -166,7 +169,14 @@ def run_trial(
     pd = PDController(c.pd.kp, c.pd.kd, s.exo_torque_max_nm)
     fes_p = FesProportional(c.kp_fes)
     alloc = FesAllocator(c.allocation.c1, c.allocation.c2, c.allocation.c3, c.allocation.max_iterations)
-    mpc = LinearMPC(model.plant, c.mpc, with_fes=fes) if condition.startswith("mpc") else None
+    solver: InlineSolver | ProcessSolver | None = None
+    if condition.startswith("mpc"):
+        # wall clock: the solver runs in its own process so the loop never waits for it
+        solver = (
+            ProcessSolver(model.plant, c.mpc, fes)
+            if loop.paced
+            else InlineSolver(model.plant, c.mpc, fes, dt)
+        )
     mpc_every = max(1, round(c.mpc.sample_time_s / dt))
     horizon_index = np.minimum(np.arange(c.mpc.horizon + 1) * mpc_every, n - 1)
     r_bi_ref, r_tri_ref = (
@@ -177,9 +187,7 @@ def run_trial(
     state_cell: dict[str, float] = {
         "tau_exo": 0.0,
         "tau_fes": 0.0,
-        "pending_exo": 0.0,
-        "pending_fes": 0.0,
-        "ready_k": -1,
+        "asked_k": 0,
         "alpha_bi": 0.0,
         "alpha_tri": 0.0,
     }
@@ -188,32 +196,33 @@ def run_trial(
         k = min(round(t / dt), n - 1)
         data.theta[k], data.theta_dot[k] = st.theta_rad, st.theta_dot_rad_s
         r_bi, r_tri = lookup(st.theta_rad)
-        if mpc is None:
+        if solver is None:
             tau = pd(st.theta_rad, st.theta_dot_rad_s, float(ref["theta_d"][k]))
             if fes and k % fes_every == 0:
                 state_cell["tau_fes"] = fes_p(st.theta_rad, float(ref["theta_d"][k]), r_tri, r_bi)
         else:
+            result = solver.poll(k)
+            if result is not None:
+                asked = int(state_cell["asked_k"])
+                data.solve_time[asked] = result.solve_time_s
+                if not result.success:
+                    data.flags[asked] |= FLAG_SOLVER_FAILED
+                state_cell["tau_exo"], state_cell["tau_fes"] = result.tau_exo_nm, result.tau_fes_nm
             if k % mpc_every == 0:
-                idx = np.minimum(k + horizon_index, n - 1)
-                res = mpc.solve(
-                    st.theta_rad,
-                    st.theta_dot_rad_s,
-                    ref["theta_d"][idx],
-                    ref["theta_dot_d"][idx],
-                    r_tri_ref[idx[1:]],
-                    r_bi_ref[idx[1:]],
-                )
-                data.solve_time[k] = res.solve_time_s
-                if not res.success:
-                    data.flags[k] |= FLAG_SOLVER_FAILED
-                state_cell["pending_exo"], state_cell["pending_fes"] = res.tau_exo_nm, res.tau_fes_nm
-                state_cell["ready_k"] = k + max(1, math.ceil(res.solve_time_s / dt))
-            if k >= state_cell["ready_k"] >= 0:
-                state_cell["tau_exo"], state_cell["tau_fes"] = (
-                    state_cell["pending_exo"],
-                    state_cell["pending_fes"],
-                )
-                state_cell["ready_k"] = -1
+                if solver.busy():
+                    data.flags[k] |= FLAG_SOLVER_BUSY  # the previous solve is still running: skip this tick
+                else:
+                    idx = np.minimum(k + horizon_index, n - 1)
+                    request = (
+                        st.theta_rad,
+                        st.theta_dot_rad_s,
+                        ref["theta_d"][idx],
+                        ref["theta_dot_d"][idx],
+                        r_tri_ref[idx[1:]],
+                        r_bi_ref[idx[1:]],
+                    )
+                    solver.submit(k, request)
+                    state_cell["asked_k"] = k
             tau = state_cell["tau_exo"]
         data.tau_exo[k] = st.tau_exo_nm
         data.tau_fes_cmd[k] = state_cell["tau_fes"] if fes else 0.0
@@ -244,6 +253,13 @@ def run_trial(
     gc.collect()
     gc.disable()
     try:
+        if isinstance(solver, ProcessSolver):
+            theta_start = float(ref["theta_d"][0])
+            wait_ready(
+                solver,
+                lambda: loop.run(0.05, lambda _t, st: pd(st.theta_rad, st.theta_dot_rad_s, theta_start)),
+            )
+        supervisor.begin_trial()
         loop.run(n * dt, torque, pulses, into=recording)
     except BaseException as exc:
         done = loop.samples_done
@@ -253,6 +269,8 @@ def run_trial(
         exc.trial = data  # type: ignore[attr-defined]
         raise
     finally:
+        if solver is not None:
+            solver.close()
         if gc_was_enabled:
             gc.enable()
     supervisor.set_pulse_widths({"biceps": 0.0, "triceps": 0.0})  # the trial is over: no stimulation after it

@@ -13,6 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import sys
 import threading
 import time
 from types import TracebackType
@@ -27,6 +28,7 @@ from fesexo.hardware.sim.subject import VirtualSubject, draw_subject
 from fesexo.protocol import Protocol
 
 CLOCKS = ("lockstep", "realtime")
+REALTIME_SWITCH_INTERVAL_S = 0.0002
 _rig_numbers = itertools.count(1)
 
 
@@ -78,6 +80,7 @@ class SimulatedRig:
             )
         self._stop = threading.Event()
         self._stepper: threading.Thread | None = None
+        self._switch_interval_s = sys.getswitchinterval()
 
     @property
     def stimulator_port(self) -> str:
@@ -100,6 +103,10 @@ class SimulatedRig:
         self.motor.start()
         self.stimulator.start()
         if self.clock_mode == "realtime":
+            # the simulated devices are threads of the host's process: a short GIL switch interval
+            # (CPython's default is 5 ms) keeps them from holding the control loop for milliseconds
+            self._switch_interval_s = sys.getswitchinterval()
+            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
             self._stepper = threading.Thread(target=self._run_realtime, name="sim-body", daemon=True)
             self._stepper.start()
         return self
@@ -123,6 +130,7 @@ class SimulatedRig:
         self._stop.set()
         if self._stepper is not None:
             self._stepper.join(timeout=2.0)
+            sys.setswitchinterval(self._switch_interval_s)
         self.motor.stop()
         self.stimulator.stop()
 

@@ -1,0 +1,106 @@
+"""Outcome figures of each trial and each subject, computed from the raw datasets of a session file.
+
+The figures of METHOD.md section 7: per trial, the RMS of θ − θ_d (deg) and the mean of τ_exo²
+(N²·m²) over the functional task (phase 1); per subject and condition, their means over the
+complete trials. Aborted trials are excluded and counted. Time courses over the task are kept on
+a common grid for the figures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from fesexo.errors import SessionError
+from fesexo.session.store import open_session, read_tree
+
+PHASE_TASK = 1
+CURVE_STEP_S = 0.01  # the figures' time grid over the task (100 Hz is finer than anything plotted)
+
+
+@dataclass(frozen=True)
+class TrialCurves:
+    """One trial's task phase on the grid t = 0, CURVE_STEP_S, … from the start of the task."""
+
+    theta_rad: np.ndarray
+    theta_d_rad: np.ndarray
+    tau_exo_nm: np.ndarray
+    tau_fes_nm: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    number: str
+    condition: str
+    rms_error_deg: float
+    mean_sq_tau_exo_nm2: float
+    curves: TrialCurves
+
+
+@dataclass
+class SubjectResults:
+    """The complete trials of one subject, and how many were aborted, per condition."""
+
+    subject_id: str
+    path: Path
+    trials: list[TrialOutcome] = field(default_factory=list)
+    aborted: dict[str, int] = field(default_factory=dict)
+
+    def conditions(self) -> set[str]:
+        return {t.condition for t in self.trials}
+
+    def count(self, condition: str) -> int:
+        return sum(1 for t in self.trials if t.condition == condition)
+
+    def mean_sq_tau_exo_nm2(self, condition: str) -> float:
+        values = [t.mean_sq_tau_exo_nm2 for t in self.trials if t.condition == condition]
+        return float(np.mean(values)) if values else math.nan
+
+    def rms_error_deg(self, condition: str) -> float:
+        values = [t.rms_error_deg for t in self.trials if t.condition == condition]
+        return float(np.mean(values)) if values else math.nan
+
+
+def trial_outcome(number: str, group: h5py.Group) -> TrialOutcome:
+    """RMS error and mean squared exo torque of one trial over its task phase, from its raw samples."""
+    phase = group["phase"][()]
+    task = phase == PHASE_TASK
+    if not task.any():
+        raise SessionError(
+            f"trial {number} has no samples of the task phase",
+            hint="the trial is damaged; rerun it (fesexo run resumes the schedule)",
+        )
+    t = group["t"][()][task]
+    theta = group["theta"][()][task]
+    theta_d = group["theta_d"][()][task]
+    tau_exo = group["tau_exo"][()][task]
+    tau_fes = group["tau_fes_est"][()][task]
+    rms_deg = math.degrees(float(np.sqrt(np.mean((theta - theta_d) ** 2))))
+    grid = np.arange(0.0, t[-1] - t[0] + 1e-9, CURVE_STEP_S)
+    rel = t - t[0]
+    curves = TrialCurves(*(np.interp(grid, rel, x) for x in (theta, theta_d, tau_exo, tau_fes)))
+    return TrialOutcome(number, str(group.attrs["condition"]), rms_deg, float(np.mean(tau_exo**2)), curves)
+
+
+def read_subject(path: Path) -> SubjectResults:
+    """Every complete trial of one session file (SessionError if the file is not a readable session)."""
+    try:
+        with open_session(Path(path)) as f:
+            subject_id = str(read_tree(f["subject"]).get("id", path.stem))
+            results = SubjectResults(subject_id, Path(path))
+            for number, group in sorted(f["trials"].items()) if "trials" in f else []:
+                condition = str(group.attrs["condition"])
+                if str(group.attrs.get("status")) != "complete":
+                    results.aborted[condition] = results.aborted.get(condition, 0) + 1
+                    continue
+                results.trials.append(trial_outcome(number, group))
+            return results
+    except (KeyError, ValueError, OSError) as exc:
+        raise SessionError(
+            f"{path} is damaged: {exc}",
+            hint="restore the file from backup, or leave it out of the report",
+        ) from exc

@@ -1,0 +1,148 @@
+"""The study report: per-subject figures, group statistics, as one plain-data document.
+
+Files that cannot be read are skipped with their message and the rest are reported. A subject
+enters the group statistics only with at least one complete trial of every condition; group
+statistics need at least MIN_SUBJECTS such subjects, and the report says why when they are missing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fesexo.analysis import stats
+from fesexo.analysis.metrics import SubjectResults, read_subject
+from fesexo.errors import SessionError
+
+MEASURES = {"mean_sq_tau_exo_nm2": "N^2*m^2", "rms_error_deg": "deg"}
+
+
+@dataclass(frozen=True)
+class MeasureStats:
+    summary: dict[str, stats.Summary]
+    anova: list[stats.AnovaRow]
+    tests: list[stats.PairedTest]
+
+
+@dataclass
+class Report:
+    subjects: list[SubjectResults]
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, why)
+    excluded: dict[str, str] = field(default_factory=dict)  # subject -> why not in the group statistics
+    group: dict[str, MeasureStats] = field(default_factory=dict)
+    normalized: dict[str, stats.Summary] = field(default_factory=dict)  # squared torque / pd, per condition
+    group_missing: str = ""
+
+    @property
+    def included(self) -> list[SubjectResults]:
+        return [s for s in self.subjects if s.subject_id not in self.excluded]
+
+    def values(self, measure: str, subjects: Iterable[SubjectResults] | None = None) -> stats.Values:
+        chosen = self.included if subjects is None else subjects
+        return {s.subject_id: {c: _measure(s, measure, c) for c in stats.FACTORS} for s in chosen}
+
+
+def _measure(s: SubjectResults, measure: str, condition: str) -> float:
+    return (
+        s.mean_sq_tau_exo_nm2(condition) if measure == "mean_sq_tau_exo_nm2" else s.rms_error_deg(condition)
+    )
+
+
+def build_report(paths: Iterable[Path]) -> Report:
+    report = Report(subjects=[])
+    seen: dict[str, Path] = {}
+    for path in paths:
+        try:
+            subject = read_subject(Path(path))
+        except SessionError as exc:
+            report.skipped.append((str(path), exc.message))
+            continue
+        if subject.subject_id in seen:
+            report.skipped.append(
+                (
+                    str(path),
+                    f"subject {subject.subject_id} is already reported from {seen[subject.subject_id]}",
+                )
+            )
+            continue
+        seen[subject.subject_id] = Path(path)
+        report.subjects.append(subject)
+        missing = [c for c in stats.FACTORS if subject.count(c) == 0]
+        if missing:
+            report.excluded[subject.subject_id] = f"no complete trial of {', '.join(missing)}"
+    n = len(report.included)
+    if n < stats.MIN_SUBJECTS:
+        report.group_missing = (
+            f"group statistics need at least {stats.MIN_SUBJECTS} subjects with every condition; "
+            f"{n} {'has' if n == 1 else 'have'} them"
+        )
+        return report
+    for measure in MEASURES:
+        values = report.values(measure)
+        report.group[measure] = MeasureStats(
+            stats.per_condition(values), stats.rm_anova(values), stats.paired_tests(values)
+        )
+    report.normalized = stats.per_condition(stats.normalized(report.values("mean_sq_tau_exo_nm2")))
+    return report
+
+
+def _number(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def to_json(report: Report) -> dict[str, Any]:
+    """The report as one JSON-ready document (NaN becomes null)."""
+
+    def clean(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: _number(v) if isinstance(v, float) else v for k, v in d.items()}
+
+    subjects = []
+    for s in report.subjects:
+        sq_pd = s.mean_sq_tau_exo_nm2("pd")
+        subjects.append(
+            {
+                "subject": s.subject_id,
+                "file": str(s.path),
+                "in_group_statistics": s.subject_id not in report.excluded,
+                "excluded_because": report.excluded.get(s.subject_id),
+                "conditions": {
+                    c: clean(
+                        {
+                            "complete_trials": s.count(c),
+                            "aborted_trials": s.aborted.get(c, 0),
+                            "mean_sq_tau_exo_nm2": s.mean_sq_tau_exo_nm2(c),
+                            "normalized_sq_tau_exo": s.mean_sq_tau_exo_nm2(c) / sq_pd
+                            if sq_pd > 0
+                            else math.nan,
+                            "rms_error_deg": s.rms_error_deg(c),
+                        }
+                    )
+                    for c in stats.FACTORS
+                },
+            }
+        )
+    group: dict[str, Any] = {}
+    for measure, m in report.group.items():
+        group[measure] = {
+            "unit": MEASURES[measure],
+            "per_condition": {c: clean(stats.as_dict(v)) for c, v in m.summary.items()},
+            "anova": [clean(stats.as_dict(r)) for r in m.anova],
+            "paired_t_tests": [clean(stats.as_dict(t)) for t in m.tests],
+        }
+    if report.normalized:
+        group["normalized_sq_tau_exo"] = {
+            "unit": "1 (relative to pd)",
+            "per_condition": {c: clean(stats.as_dict(v)) for c, v in report.normalized.items()},
+        }
+    return {
+        "subjects": subjects,
+        "group": group or None,
+        "group_missing": report.group_missing or None,
+        "n_subjects_in_group": len(report.included),
+        "skipped_files": [{"file": f, "error": e} for f, e in report.skipped],
+        "alpha": stats.ALPHA,
+        "bonferroni_comparisons": len(stats.COMPARISONS),
+    }

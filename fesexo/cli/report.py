@@ -1,0 +1,165 @@
+"""`fesexo report`: per-subject outcomes, group statistics and figures from session files."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from fesexo.analysis import stats
+from fesexo.analysis.figures import report_figures
+from fesexo.analysis.report import Report, build_report, to_json
+from fesexo.cli.ui import console, err_console, guarded
+from fesexo.errors import SessionError
+
+TITLES = {
+    "mean_sq_tau_exo_nm2": "Mean squared exo torque (N²·m²)",
+    "rms_error_deg": "RMS position error (deg)",
+}
+
+
+def _f(x: float, digits: int = 3) -> str:
+    return f"{x:.{digits}f}" if math.isfinite(x) else "—"
+
+
+def _p(p: float, significant: bool) -> str:
+    return f"{p:.4f}{' *' if significant else ''}" if math.isfinite(p) else "—"
+
+
+def _subject_table(report: Report) -> Table:
+    table = Table(title="Per subject: mean over complete trials (normalized squared torque in brackets)")
+    table.add_column("subject")
+    for c in stats.FACTORS:
+        table.add_column(c, justify="right")
+    table.add_column("trials", justify="right")
+    for s in report.subjects:
+        ref = s.mean_sq_tau_exo_nm2("pd")
+        cells = []
+        for c in stats.FACTORS:
+            sq = s.mean_sq_tau_exo_nm2(c)
+            norm = sq / ref if ref > 0 else math.nan
+            cells.append(
+                f"{_f(sq)} N²m² [{_f(norm, 2)}]\n{_f(s.rms_error_deg(c), 2)}°" if s.count(c) else "—"
+            )
+        aborted = sum(s.aborted.values())
+        name = s.subject_id + (" (not in group)" if s.subject_id in report.excluded else "")
+        table.add_row(name, *cells, f"{len(s.trials)}" + (f" +{aborted} aborted" if aborted else ""))
+    return table
+
+
+def _group_table(report: Report, measure: str) -> Table:
+    """Controller × {without FES, with FES, difference, p}, plus the MPC − PD row."""
+    m = report.group[measure]
+    tests = {(t.a, t.b): t for t in m.tests}
+    table = Table(title=f"{TITLES[measure]} — mean ± SEM, n = {len(report.included)}")
+    for col in ("controller", "without FES", "with FES", "difference", "p (Bonferroni)"):
+        table.add_column(col, justify="left" if col == "controller" else "right")
+    for name, off, on in (("PD", "pd", "pd-fes"), ("MPC", "mpc", "mpc-fes")):
+        t = tests[(off, on)]
+        row = [name, f"{_f(m.summary[off].mean)} ± {_f(m.summary[off].sem)}"]
+        row += [f"{_f(m.summary[on].mean)} ± {_f(m.summary[on].sem)}", f"{t.mean_difference:+.3f}"]
+        table.add_row(*row, _p(t.p_bonferroni, t.significant))
+    pd_mpc, fes = tests[("pd", "mpc")], tests[("pd-fes", "mpc-fes")]
+    table.add_row(
+        "MPC − PD",
+        f"{pd_mpc.mean_difference:+.3f} (p {_p(pd_mpc.p_bonferroni, pd_mpc.significant)})",
+        f"{fes.mean_difference:+.3f} (p {_p(fes.p_bonferroni, fes.significant)})",
+        "",
+        "",
+    )
+    if measure == "mean_sq_tau_exo_nm2":
+        n = report.normalized
+        table.add_row(
+            "normalized to PD",
+            f"PD {_f(n['pd'].mean, 2)} · MPC {_f(n['mpc'].mean, 2)}",
+            f"PD {_f(n['pd-fes'].mean, 2)} · MPC {_f(n['mpc-fes'].mean, 2)}",
+            "",
+            "",
+        )
+    return table
+
+
+def _anova_table(report: Report) -> Table:
+    table = Table(title="2×2 repeated-measures ANOVA (controller × FES)")
+    for col in ("measure", "effect", "F", "df", "p", "partial η²"):
+        table.add_column(col, justify="left" if col in ("measure", "effect") else "right")
+    for measure, m in report.group.items():
+        for r in m.anova:
+            row = [
+                TITLES[measure].split(" (")[0],
+                r.effect,
+                _f(r.f_value, 2),
+                f"{r.df_num:.0f}, {r.df_den:.0f}",
+            ]
+            table.add_row(*row, _p(r.p, r.p < stats.ALPHA), _f(r.partial_eta_sq, 2))
+    return table
+
+
+def print_report(report: Report) -> None:
+    """The report as rich tables on the terminal."""
+    console.print(_subject_table(report))
+    if report.group_missing:
+        console.print(f"[yellow]no group statistics[/]: {report.group_missing}")
+    else:
+        for measure in report.group:
+            console.print(_group_table(report, measure))
+        console.print(_anova_table(report))
+        console.print(
+            f"* significant: p < {stats.ALPHA / len(stats.COMPARISONS):.4f} "
+            f"(α = {stats.ALPHA} Bonferroni over {len(stats.COMPARISONS)} paired t-tests); "
+            "ANOVA at α = 0.05"
+        )
+    for s, why in report.excluded.items():
+        console.print(f"[yellow]{s} left out of the group statistics[/]: {why}")
+    aborted = sum(sum(s.aborted.values()) for s in report.subjects)
+    if aborted:
+        console.print(f"{aborted} aborted trial(s) excluded")
+
+
+def session_files(files: list[Path] | None, sessions: Path) -> list[Path]:
+    if files:
+        return list(files)
+    found = sorted(Path(sessions).glob("*.h5"))
+    if not found:
+        raise SessionError(
+            f"no session files in {sessions}",
+            hint="give session files, or --sessions DIR; run fesexo study or fesexo run first",
+        )
+    return found
+
+
+def produce_report(paths: list[Path], out: Path, as_json: bool) -> int:
+    """Read, print (or emit JSON) and draw the report; the exit code (2 when a file was skipped)."""
+    report = build_report(paths)
+    for path, why in report.skipped:
+        err_console.print(f"[bold red]error:[/] skipped {path}: {why}", highlight=False, soft_wrap=True)
+    if not report.subjects:
+        raise SessionError("no readable session file to report", hint="check the files named above")
+    figures = report_figures(report, out)
+    if as_json:
+        typer.echo(json.dumps(to_json(report), indent=2, allow_nan=False))
+        err_console.print(f"figures: {len(figures)} files in {out}", highlight=False)
+    else:
+        print_report(report)
+        console.print(f"figures: {', '.join(p.name for p in figures)} in {out}", highlight=False)
+    return 2 if report.skipped else 0
+
+
+def report(
+    files: Annotated[
+        list[Path] | None, typer.Argument(help="Session files (default: every .h5 in --sessions).")
+    ] = None,
+    sessions: Annotated[Path, typer.Option("--sessions", help="Folder of session files.")] = Path("sessions"),
+    out: Annotated[Path, typer.Option("--out", help="Folder for the figures (PNG and PDF).")] = Path(
+        "reports"
+    ),
+    as_json: Annotated[bool, typer.Option("--json", help="Print the numbers as one JSON document.")] = False,
+) -> None:
+    """Summarize sessions: squared exo torque and RMS error per condition, statistics, figures."""
+    code = guarded(produce_report)(guarded(session_files)(files, sessions), out, as_json)
+    if code:
+        raise typer.Exit(code)

@@ -1,0 +1,136 @@
+"""When an MPC solution takes effect: one solver, never two solves at once, latency honoured.
+
+Both schedulers take a solve request at an MPC tick (if the solver is free) and hand the result
+back from ``poll`` once it is available; the runner applies it at that sample.
+
+- ``InlineSolver`` (lockstep rigs): solves at once, but releases the result only after its
+  measured solve time has passed on the simulated clock, so computation delay is part of the
+  experiment and results do not depend on how fast the host is, beyond that delay.
+- ``ProcessSolver`` (wall-clock rigs): solves in a worker process, so the 1 kHz loop never waits
+  for the solver (a CasADi solve in a thread of the loop's process stalls it for milliseconds).
+
+A tick that finds the solver still busy is skipped and counted: the previous input stays applied.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing
+import time
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from fesexo.control.mpc import LinearMPC, MPCResult
+from fesexo.dynamics import PlantParams
+from fesexo.errors import DeviceError
+from fesexo.protocol import MPCSettings
+
+Request = tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+class InlineSolver:
+    """Solve now; release the result once its solve time has passed in simulated time."""
+
+    def __init__(self, plant: PlantParams, settings: MPCSettings, with_fes: bool, period_s: float) -> None:
+        self._mpc = LinearMPC(plant, settings, with_fes=with_fes)
+        self._period_s = period_s
+        self._pending: MPCResult | None = None
+        self._ready_k = 0
+
+    def busy(self) -> bool:
+        return self._pending is not None
+
+    def submit(self, k: int, request: Request) -> MPCResult:
+        result = self._mpc.solve(*request)
+        self._pending = result
+        self._ready_k = k + max(1, math.ceil(result.solve_time_s / self._period_s))
+        return result
+
+    def poll(self, k: int) -> MPCResult | None:
+        if self._pending is None or k < self._ready_k:
+            return None
+        result, self._pending = self._pending, None
+        return result
+
+    def close(self) -> None:
+        pass
+
+
+def _serve(conn: Connection, plant: PlantParams, settings: MPCSettings, with_fes: bool) -> None:
+    """Worker process: build the MPC once, then answer each request with its result."""
+    mpc = LinearMPC(plant, settings, with_fes=with_fes)
+    conn.send("ready")
+    while True:
+        request = conn.recv()
+        if request is None:
+            return
+        r = mpc.solve(*request)
+        conn.send((r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success))
+
+
+class ProcessSolver:
+    """The MPC in a worker process: submit never blocks, poll returns the result when it is there."""
+
+    STARTUP_TIMEOUT_S = 60.0
+
+    def __init__(self, plant: PlantParams, settings: MPCSettings, with_fes: bool) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, plant, settings, with_fes), daemon=True)
+        self._proc.start()
+        child.close()
+        self._busy = False
+        self._sent_at = 0.0
+
+    def ready(self) -> bool:
+        """True once the worker has built its solver (call until it is, holding the arm meanwhile)."""
+        if self._conn.poll():
+            if self._conn.recv() != "ready":
+                raise DeviceError("the MPC worker process did not start", hint="rerun with --debug")
+            return True
+        if not self._proc.is_alive():
+            raise DeviceError("the MPC worker process died while starting", hint="rerun with --debug")
+        return False
+
+    def busy(self) -> bool:
+        return self._busy
+
+    def submit(self, k: int, request: Request) -> None:
+        self._conn.send(request)
+        self._busy = True
+        self._sent_at = time.perf_counter()
+
+    def poll(self, k: int) -> MPCResult | None:
+        if not self._busy:
+            return None
+        if not self._conn.poll():
+            if not self._proc.is_alive():
+                raise DeviceError("the MPC worker process died", hint="rerun the trial; see --debug")
+            return None
+        tau_exo, tau_fes, _solve_s, success = self._conn.recv()
+        self._busy = False
+        # the latency that matters on a wall-clock rig: from request to result in the loop
+        return MPCResult(tau_exo, tau_fes, time.perf_counter() - self._sent_at, success)
+
+    def close(self) -> None:
+        with contextlib.suppress(BrokenPipeError, OSError):  # the worker is gone already: nothing to stop
+            self._conn.send(None)
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=2.0)
+        self._conn.close()
+
+
+def wait_ready(solver: ProcessSolver, hold: Any) -> None:
+    """Keep calling hold() (one short stretch of the loop holding the arm) until the worker is ready."""
+    deadline = time.monotonic() + ProcessSolver.STARTUP_TIMEOUT_S
+    while not solver.ready():
+        if time.monotonic() > deadline:
+            raise DeviceError(
+                "the MPC worker process did not get ready in time", hint="check the machine's load"
+            )
+        hold()
