@@ -7,10 +7,12 @@ hyperparameters — and rebuilt from them with the optimizer off, never unpickle
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
@@ -40,6 +42,7 @@ class TorqueMap:
     length_scale_rad: float = 1.0
     noise: float = 1e-2
     _gp: GaussianProcessRegressor | None = field(default=None, repr=False, compare=False)
+    fit_notes: list[str] = field(default_factory=list, repr=False, compare=False)  # not stored
 
     def fit(self, theta_rad: np.ndarray, max_torque_nm: np.ndarray, seed: int = 0) -> TorqueMap:
         """Fit on signed max torques (biceps positive, triceps negative) measured at these angles."""
@@ -54,7 +57,13 @@ class TorqueMap:
             n_restarts_optimizer=3,
             random_state=seed,
         )
-        gp.fit(x[:, None], residual)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ConvergenceWarning)
+            gp.fit(x[:, None], residual)
+        # a hyperparameter at its bound is worth telling the operator, not a stray library warning
+        self.fit_notes = [
+            str(w.message).split(".")[0] for w in caught if issubclass(w.category, ConvergenceWarning)
+        ]
         params = gp.kernel_.get_params()
         self.constant = float(params["k1__k1__constant_value"])
         self.length_scale_rad = float(params["k1__k2__length_scale"])

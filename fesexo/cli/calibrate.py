@@ -353,6 +353,9 @@ def _torque_map_step(
             cells.append(f"{float(mean[0]):+.2f} ± {1.96 * float(std[0]):.2f}")
         table.add_row(f"{math.degrees(angle):.0f}", *cells)
     console.print(table)
+    for m, tm in maps.items():
+        for note in tm.fit_notes:
+            console.print(f"[yellow]note ({m} map)[/]: {note} — check the plot for wiggles between angles")
     figure = figures.torque_map_figure(store.path.with_name(f"{store.subject_id}-torque-map.png"), maps)
 
     def write(f: h5py.File) -> None:

@@ -1,0 +1,70 @@
+"""MPC solve time of every solver fesexo offers, on the mpc-fes problem over a full trial.
+
+The protocol's horizon and sampling time; lockstep simulated rig, so every solver sees the same
+subject and the same trajectory. "Solve time" is the whole controller call (linearization,
+discretization, argument packing, solve). Tracking figures beside each solver show what a faster
+solver costs in accuracy (target: default p99 ≤ 1 ms, ≥ 5× faster than IPOPT's p99, RMS within 5 %).
+
+    python bench/mpc_solvers.py
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import percentiles_ms, run_one_trial, save, table, with_solver
+from fesexo.protocol import MPC_SOLVERS, load_protocol
+
+
+def main() -> dict[str, object]:
+    protocol = load_protocol()
+    default = protocol.control.mpc.solver
+    results: dict[str, dict[str, float]] = {}
+    for solver in MPC_SOLVERS:
+        data = run_one_trial(with_solver(protocol, solver), "mpc-fes")
+        solves = data.solve_time[data.solve_time > 0]
+        results[solver] = {
+            **percentiles_ms(solves),
+            "rms_error_deg": data.rms_error_deg,
+            "mean_sq_tau_exo_nm2": data.mean_sq_tau_exo,
+            "status": data.status,
+        }
+    ipopt = results["ipopt"]
+    rows = []
+    for solver, r in results.items():
+        rows.append(
+            [
+                solver + (" (default)" if solver == default else ""),
+                r["median_ms"],
+                r["p99_ms"],
+                r["max_ms"],
+                ipopt["p99_ms"] / r["p99_ms"],
+                r["rms_error_deg"],
+                r["rms_error_deg"] / ipopt["rms_error_deg"],
+                r["mean_sq_tau_exo_nm2"],
+            ]
+        )
+    c = protocol.control.mpc
+    table(
+        f"mpc-fes, N = {c.horizon}, T_s = {c.sample_time_s * 1e3:.0f} ms, one full trial per solver",
+        ["solver", "median ms", "p99 ms", "max ms", "IPOPT p99 / p99", "RMS °", "RMS / IPOPT", "τ_exo² N²m²"],
+        rows,
+    )
+    d = results[default]
+    verdict = {
+        "default": default,
+        "default_p99_le_1ms": d["p99_ms"] <= 1.0,
+        "default_5x_faster_than_ipopt_p99": ipopt["p99_ms"] / d["p99_ms"] >= 5.0,
+        "tracking_within_5pct_of_ipopt": abs(d["rms_error_deg"] / ipopt["rms_error_deg"] - 1.0) <= 0.05,
+    }
+    print(verdict)
+    out = {"horizon": c.horizon, "sample_time_s": c.sample_time_s, "solvers": results, "targets": verdict}
+    save("mpc_solvers", out)
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""The 1 kHz loop on the wall clock: lateness and deadline misses per condition, a full trial each.
+
+The simulated rig in real-time mode (its devices run on the wall clock beside the loop), the
+MPC solving alongside in its worker process. A miss is a period that ended more than the
+protocol's threshold late; each is attributed to what that period did besides the torque
+command: an FES update, an MPC request/result, or nothing of fesexo's own (host scheduling).
+Target: p99 lateness ≤ 0.2 ms and no miss over 1 ms caused by fesexo itself.
+
+    python bench/realtime_loop.py
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import percentiles_ms, run_one_trial, save, table
+from fesexo.errors import FesexoError
+from fesexo.protocol import CONDITIONS, load_protocol
+
+
+def main() -> dict[str, object]:
+    protocol = load_protocol()
+    c = protocol.control
+    threshold_s = protocol.safety.deadline_miss_threshold_s
+    fes_every = round(c.fes_update_period_s / c.loop_period_s)
+    mpc_every = round(c.mpc.sample_time_s / c.loop_period_s)
+    results: dict[str, dict[str, object]] = {}
+    for condition in CONDITIONS:
+        try:
+            data = run_one_trial(protocol, condition, realtime=True)
+            status = "complete"
+        except FesexoError as exc:
+            data = exc.trial  # type: ignore[attr-defined]
+            status = f"stopped: {exc.message}"
+        late = data.late
+        k = np.nonzero(late > threshold_s)[0]
+        fes = condition.endswith("fes") & (k % fes_every == 0)
+        mpc = condition.startswith("mpc") & (k % mpc_every == 0) & ~fes
+        causes = {
+            "fes update": int(fes.sum()),
+            "mpc request": int(mpc.sum()),
+            "other": int((~fes & ~mpc).sum()),
+        }
+        results[condition] = {
+            "status": status,
+            "samples": int(late.size),
+            "lateness": percentiles_ms(late),
+            "misses": int(k.size),
+            "misses_by_cause": causes,
+            "worst_miss_ms": float(late.max() * 1e3),
+        }
+    table(
+        f"real-time loop at {1 / c.loop_period_s:.0f} Hz, one full trial each "
+        f"(miss: > {threshold_s * 1e3:.1f} ms late)",
+        ["condition", "status", "median ms", "p99 ms", "max ms", "misses", "fes", "mpc", "other"],
+        [
+            [
+                cond,
+                r["status"],
+                r["lateness"]["median_ms"],
+                r["lateness"]["p99_ms"],
+                r["lateness"]["max_ms"],
+                r["misses"],
+                *r["misses_by_cause"].values(),
+            ]
+            for cond, r in results.items()
+        ],
+    )
+    out = {"threshold_ms": threshold_s * 1e3, "conditions": results}
+    save("realtime_loop", out)
+    return out
+
+
+if __name__ == "__main__":
+    main()
