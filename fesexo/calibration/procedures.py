@@ -25,10 +25,22 @@ def _no_progress(_fraction: float) -> None:
     return None
 
 
+REST_SETTLE_S = 0.1  # held with stimulation off before a lockstep rest jumps ahead
+
+
 class CalibrationRig:
     """An armed rig holding postures with a PID; every segment is recorded."""
 
-    def __init__(self, protocol: Protocol, supervisor: Supervisor, paced: bool) -> None:
+    def __init__(
+        self,
+        protocol: Protocol,
+        supervisor: Supervisor,
+        paced: bool,
+        fast_forward: Callable[[float], None] | None = None,
+    ) -> None:
+        """fast_forward: on a lockstep simulated rig, the rig's rest (simulated time jumps ahead with the
+        arm held and the muscles recovering exactly); elsewhere rests are held in real time."""
+        self.fast_forward = fast_forward
         c = protocol.control
         self.period_s = c.loop_period_s
         self.loop = ControlLoop(
@@ -59,6 +71,16 @@ class CalibrationRig:
     def hold(self, duration_s: float, pulses: PulseLaw | None = None) -> Recording:
         target = self.setpoint_rad
         return self.loop.run(duration_s, self._torque(lambda _t: target), pulses)
+
+    def rest(self, duration_s: float) -> None:
+        """The subject rests without stimulation, the arm held where it is; nothing is recorded."""
+        if self.fast_forward is None:
+            self.hold(duration_s, _silence)
+            return
+        # stimulation off through the supervisor first (the last segment may have ended stimulating)
+        settle_s = min(duration_s, REST_SETTLE_S)
+        self.hold(settle_s, _silence)
+        self.fast_forward(duration_s - settle_s)
 
 
 # ------------------------------------------------------------------------------------ gravity
@@ -142,7 +164,7 @@ def search_pulse_widths(
             and response_nm(rec, sign, s.baseline_window_s, half, rec.t[-1] + 1e-9) >= s.measurable_torque_nm
         ):
             pw_min = pw
-        rig.hold(s.pw_search_rest_s, _silence)
+        rig.rest(s.pw_search_rest_s)
         progress(min(pw / ceiling_s, 1.0))
         pw = round((pw + s.pw_search_step_s) * 1e7) / 1e7  # whole 0.1 µs, no float creep
     if accepted is None:
@@ -257,7 +279,7 @@ def measure_torque_map(
     theta: dict[str, list[float]] = {m: [] for m in pw_max_s}
     torque: dict[str, list[float]] = {m: [] for m in pw_max_s}
     total = s.passes * len(s.angles_rad)
-    rig.hold(s.rest_before_s, _silence)
+    rig.rest(s.rest_before_s)
     for _ in range(s.passes):
         for angle in rng.permutation(np.array(s.angles_rad)):
             order.append(float(angle))
@@ -283,6 +305,6 @@ def measure_torque_map(
                     magnitude /= float(np.mean(activation[rec.t >= start]))
                 theta[muscle].append(float(np.mean(rec.theta[rec.t >= start])))
                 torque[muscle].append(signs[muscle] * magnitude)
-                rig.hold(s.rest_s, _silence)
+                rig.rest(s.rest_s)
             progress(len(order) / total)
     return TorqueMapPoints(order, theta, torque)

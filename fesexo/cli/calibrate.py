@@ -446,7 +446,9 @@ def run_calibration(
         )
     with connected_rig(protocol, subject) as (sim, _devices, sup), sup.signals():
         sup.arm(protocol.stimulation.frequency_hz)
-        rig = CalibrationRig(protocol, sup, paced=sim is None)
+        rig = CalibrationRig(
+            protocol, sup, paced=sim is None, fast_forward=sim.rest if sim is not None else None
+        )
         written = 0
         for name in todo:
             _run_step(name, protocol, rig, sim, store, asker)

@@ -200,9 +200,10 @@ class Body:
                 self.subject.recruitment_drift * float(self._rng.standard_normal()) if self.noise else 0.0
             )
 
-    def rest(self, duration_s: float) -> None:
+    def rest(self, duration_s: float, advance_time: bool = True) -> None:
         """The subject rests without stimulation (the exo holds the arm still)."""
         for m in self.muscles.values():
             m.rest(duration_s)
         self.theta_dot_rad_s = 0.0
-        self.time_s += duration_s
+        if advance_time:
+            self.time_s += duration_s

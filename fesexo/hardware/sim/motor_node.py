@@ -3,9 +3,11 @@
 It answers every frame like the real drive: motor mode on/off, set zero, MIT set-points with
 the impedance law τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, replies with position, velocity,
 torque, temperature and error code, and zeroes its torque by itself when commands stop for
-100 ms. In lockstep each set-point advances the body by one control period, and the node
-answers inside the sender's ``send`` call (its inbox on the virtual channel is synchronous), so
-no thread hand-off sits between command and reply; in real time a thread serves the bus.
+100 ms. The node answers inside the sender's ``send`` call (its inbox on the virtual channel is
+synchronous), so no thread hand-off sits between command and reply. In lockstep each set-point
+advances the body by one control period; in real time each frame first advances the body to the
+rig's wall clock (``catch_up``), so the physics runs in the periods it really spans, on the
+host's thread, with no GIL contention from a stepping thread.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from fesexo.hardware.sim.stimulator import StimulationOutputs
 
 COMMAND_TIMEOUT_S = 0.1
 HOST_ID = 0
+MAX_CATCH_UP_STEPS = 200  # a host stalled longer than this many periods: the gap is skipped, not replayed
 
 
 @dataclass
@@ -35,6 +38,7 @@ class MotorFaults:
     error_code: MotorFault = MotorFault.NONE  # report this error from now on
     freeze: bool = False  # the encoder reading stops changing
     jump_rad: float = 0.0  # the next reading is off by this much (an impossible jump)
+    delay_s: float = 0.0  # answer this late (wall time), from another thread
 
 
 class SimulatedMotorNode:
@@ -48,15 +52,17 @@ class SimulatedMotorNode:
         motor_id: int,
         model_name: str,
         lock: threading.Lock,
-        lockstep: bool = True,
+        clock: Callable[[], float] | None = None,
     ) -> None:
+        """clock: the rig's wall clock (seconds since the rig started) in real time; None in lockstep."""
         self.body = body
         self.outputs = outputs
         self.channel = channel
         self.motor_id = motor_id
         self.model = cubemars.model(model_name)
         self.lock = lock
-        self.lockstep = lockstep
+        self.clock = clock
+        self.lockstep = clock is None
         self.faults = MotorFaults()
         self.enabled = False
         self.zero_offset_rad = 0.0
@@ -65,25 +71,25 @@ class SimulatedMotorNode:
         self.frames_rejected = 0
         self._frozen: SensorReading | None = None
         self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        if lockstep:
-            inbox = _SynchronousInbox(self._on_frame)
-            bus = self._bus
-            bus.channel[bus.channel.index(bus.queue)] = inbox  # type: ignore[attr-defined]
-            bus.queue = inbox  # type: ignore[attr-defined]
-        else:
-            self._thread = threading.Thread(target=self._serve, name=f"sim-motor-{motor_id}", daemon=True)
-
-    def start(self) -> None:
-        if self._thread is not None:
-            self._thread.start()
+        inbox = _SynchronousInbox(self._on_frame)
+        bus = self._bus
+        bus.channel[bus.channel.index(bus.queue)] = inbox  # type: ignore[attr-defined]
+        bus.queue = inbox  # type: ignore[attr-defined]
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
         self._bus.shutdown()
+
+    def catch_up(self) -> None:
+        """Real time: advance the body period by period up to the rig's clock (caller holds the lock)."""
+        if self.clock is None:
+            return
+        b = self.body
+        due = int((self.clock() - b.time_s) / b.dt_s)
+        if due > MAX_CATCH_UP_STEPS:
+            b.time_s += (due - MAX_CATCH_UP_STEPS) * b.dt_s
+            due = MAX_CATCH_UP_STEPS
+        for _ in range(due):
+            self.advance()
 
     def motor_torque_nm(self) -> float:
         """Torque the drive applies now for its set-point (zero when disabled or timed out)."""
@@ -132,22 +138,23 @@ class SimulatedMotorNode:
             channel=self.channel,
             is_rx=True,
         )
-        # deliver to every other node on the virtual channel, as VirtualBus.send does, minus its deepcopy
+        if self.faults.delay_s > 0.0:
+            threading.Timer(self.faults.delay_s, self._deliver, (msg,)).start()
+        else:
+            self._deliver(msg)
+
+    def _deliver(self, msg: can.Message) -> None:
+        """To every other node on the virtual channel, as VirtualBus.send does, minus its deepcopy."""
         bus = self._bus
         for inbox in bus.channel:  # type: ignore[attr-defined]
             if inbox is not bus.queue:  # type: ignore[attr-defined]
                 inbox.put(msg)
 
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            msg = self._bus.recv(timeout=0.05)
-            if msg is not None:
-                self._on_frame(msg)
-
     def _on_frame(self, msg: can.Message) -> None:
         if msg.arbitration_id != self.motor_id:
             return
         with self.lock:
+            self.catch_up()
             try:
                 frame = cubemars.decode_command(bytes(msg.data), self.model)
             except ProtocolError:

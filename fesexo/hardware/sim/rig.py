@@ -29,6 +29,7 @@ from fesexo.protocol import Protocol
 
 CLOCKS = ("lockstep", "realtime")
 REALTIME_SWITCH_INTERVAL_S = 0.0002
+KEEPER_PERIOD_S = 0.02  # real time: how often the body is brought up to date when no frame arrives
 _rig_numbers = itertools.count(1)
 
 
@@ -69,7 +70,7 @@ class SimulatedRig:
             protocol.rig.exo.motor_id,
             protocol.rig.exo.motor_model,
             self.lock,
-            lockstep=clock == "lockstep",
+            clock=None if clock == "lockstep" else self.now,
         )
         self.stimulator: PtyDevice
         if protocol.rig.stimulator.kind == "uecu":
@@ -79,7 +80,7 @@ class SimulatedRig:
                 self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
             )
         self._stop = threading.Event()
-        self._stepper: threading.Thread | None = None
+        self._keeper: threading.Thread | None = None
         self._switch_interval_s = sys.getswitchinterval()
 
     @property
@@ -96,40 +97,39 @@ class SimulatedRig:
         A host keeps its stimulator alive through a rest; the jump skips those keep-alive packets,
         so the device is told it heard them (its watchdog still guards every other silence)."""
         with self.lock:
-            self.body.rest(duration_s)
+            if self.outputs.delivering():
+                raise RuntimeError("a rest needs stimulation off first (set the pulse widths to zero)")
+            if self.clock_mode == "lockstep":
+                self.body.rest(duration_s)
+            else:  # on the wall clock the rest takes its real time; only the subject's recovery is modelled
+                self.body.rest(duration_s, advance_time=False)
             self.stimulator.host_kept_alive()
 
     def __enter__(self) -> SimulatedRig:
-        self.motor.start()
         self.stimulator.start()
         if self.clock_mode == "realtime":
-            # the simulated devices are threads of the host's process: a short GIL switch interval
-            # (CPython's default is 5 ms) keeps them from holding the control loop for milliseconds
+            # the simulated stimulator is a thread of the host's process: a short GIL switch interval
+            # (CPython's default is 5 ms) keeps it from holding the control loop for milliseconds
             self._switch_interval_s = sys.getswitchinterval()
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-            self._stepper = threading.Thread(target=self._run_realtime, name="sim-body", daemon=True)
-            self._stepper.start()
+            self._t0 = time.monotonic()
+            self._keeper = threading.Thread(target=self._keep_time, name="sim-body", daemon=True)
+            self._keeper.start()
         return self
 
-    def _run_realtime(self) -> None:
-        period = self.body.dt_s
-        next_tick = time.perf_counter()
-        while not self._stop.is_set():
-            next_tick += period
+    def _keep_time(self) -> None:
+        """Real time: the body moves on when no frame arrives too (the drive times out, the arm falls);
+        while a host commands the drive, each frame has already brought the body up to date."""
+        while not self._stop.wait(KEEPER_PERIOD_S):
             with self.lock:
-                self.motor.advance()
-            delay = next_tick - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.05:  # far behind (machine stalled): do not try to catch up in a burst
-                next_tick = time.perf_counter()
+                self.motor.catch_up()
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self._stop.set()
-        if self._stepper is not None:
-            self._stepper.join(timeout=2.0)
+        if self._keeper is not None:
+            self._keeper.join(timeout=2.0)
             sys.setswitchinterval(self._switch_interval_s)
         self.motor.stop()
         self.stimulator.stop()

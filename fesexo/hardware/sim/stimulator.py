@@ -252,9 +252,10 @@ class SimulatedRehaStim2(PtyDevice):
             except ProtocolError:
                 self.frames_rejected += 1
                 continue
+            if self.faults.silent:
+                continue  # a hung device: it hears nothing, and only its own watchdog stops stimulation
             self.last_valid_s = self.clock()
-            if not self.faults.silent:
-                self._handle(msg)
+            self._handle(msg)
 
 
 UECU = STIMULATOR_MODELS["uecu"]

@@ -1,0 +1,151 @@
+"""Device faults injected at random moments of a trial, through the simulated devices' hooks.
+
+For each fault: a safety stop soon after the fault (stimulation off, zero torque, motor
+released), the event recorded, the partial trial kept as aborted, and the rig usable again
+after the fault is cleared and the operator re-arms.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fesexo.calibration.procedures import CalibrationRig
+from fesexo.cli.rig import connected_rig
+from fesexo.control import pd as pd_module
+from fesexo.errors import SafetyStop
+from fesexo.hardware import sciencemode2 as sm
+from fesexo.hardware.cubemars import MotorFault
+from fesexo.hardware.sim.motor_node import MotorFaults
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.sim.stimulator import StimulatorFaults
+from fesexo.protocol import Protocol
+from fesexo.trial.model import load_subject_model
+from fesexo.trial.runner import run_trial
+from fesexo.trial.trajectory import load_trajectory
+from tests.conftest import SUBJECTS
+
+pytestmark = pytest.mark.slow
+
+Inject = Callable[[SimulatedRig], None]
+
+
+def _set(target: str, name: str, value: Any) -> Inject:
+    def inject(rig: SimulatedRig) -> None:
+        setattr(rig.motor.faults if target == "motor" else rig.stimulator.faults, name, value)
+
+    return inject
+
+
+# fault -> (injection, condition to run, event kind expected, periods allowed from fault to stop)
+FAULTS: dict[str, tuple[Inject, str, str, int]] = {
+    "dropped CAN reply": (_set("motor", "drop_replies", 1), "pd", "device", 1),
+    "CAN silence longer than the motor timeout": (_set("motor", "drop_replies", 500), "pd-fes", "device", 1),
+    "CAN reply later than the reply timeout": (_set("motor", "delay_s", 0.8), "pd", "device", 1),
+    "motor error code": (_set("motor", "error_code", MotorFault.OVER_TEMPERATURE), "pd-fes", "device", 1),
+    "impossible encoder jump": (_set("motor", "jump_rad", 0.4), "pd", "encoder-jump", 1),
+    "frozen encoder": (_set("motor", "freeze", True), "pd", "stale-encoder", 40),
+    "CRC-bad serial frame": (_set("stim", "garble_next", 1), "pd-fes", "stimulator", 60),
+    "missing acknowledgement": (_set("stim", "drop_acks", 1), "pd-fes", "stimulator", 60),
+    "stimulator falls silent": (_set("stim", "silent", True), "pd-fes", "stimulator", 60),
+    "electrode error packet": (
+        lambda rig: rig.stimulator.report_error(sm.StimulationErrorCode.ELECTRODE),  # type: ignore[attr-defined]
+        "pd-fes",
+        "stimulator",
+        30,
+    ),
+}
+
+
+def _run_with_fault(
+    protocol: Protocol, path: Path, subject: str, condition: str, inject: Inject, at_k: int
+) -> tuple[SafetyStop, Any, SimulatedRig, Any, CalibrationRig]:
+    model = load_subject_model(path, subject, protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    cm = connected_rig(protocol, subject)
+    sim, _devices, sup = cm.__enter__()
+    assert sim is not None
+    sup.arm(protocol.stimulation.frequency_hz)
+    rig = CalibrationRig(protocol, sup, paced=False)
+    rig.move(model.theta_rest_rad, 1.0)
+    done = [False]
+
+    def on_sample(k: int, _data: Any) -> None:
+        if k >= at_k and not done[0]:
+            done[0] = True
+            inject(sim)
+
+    with pytest.raises(SafetyStop) as caught:
+        run_trial(protocol, sup, rig.loop, condition, model, trajectory, on_sample)
+    return caught.value, cm, sim, sup, rig
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_each_device_fault_reaches_the_safe_state_and_the_rig_can_be_rearmed(
+    fault: str, calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol
+) -> None:
+    inject, condition, kind, allowed_periods = FAULTS[fault]
+    subject = SUBJECTS[list(FAULTS).index(fault) % len(SUBJECTS)]
+    rng = np.random.default_rng(abs(hash(fault)) % 2**32)
+    at_k = int(rng.integers(25, 110)) * 100  # a random moment of the functional task (every 0.1 s)
+    stop, cm, sim, sup, rig = _run_with_fault(
+        protocol, calibrated[subject][1], subject, condition, inject, at_k
+    )
+    try:
+        # the safe state: stimulation off, zero torque, motor released
+        assert not sim.motor.enabled and sim.motor.motor_torque_nm() == 0.0
+        if fault == "stimulator falls silent":
+            # a hung stimulator cannot be told to stop: the host records that, and the device's own
+            # 1200 ms watchdog ends stimulation (lockstep time moves only with frames: send some)
+            assert any(e.kind == "safe-state" and "stimulator" in e.detail for e in sup.events)
+            for _ in range(1300):
+                sup.exo.command_torque(0.0)  # the driver itself, below the tripped supervisor
+            sim.stimulator.poll()
+        assert not sim.outputs.delivering()
+        assert sup.tripped and not sup.armed
+        assert any(e.kind == kind for e in sup.events), [(e.kind, e.detail) for e in sup.events]
+        # the partial trial is kept, marked aborted, and ends soon after the fault
+        trial = stop.trial  # type: ignore[attr-defined]
+        assert trial.status == "aborted" and trial.detail
+        assert at_k <= len(trial.t) <= at_k + allowed_periods + 1
+        # a clear message for the operator
+        assert stop.message and stop.hint
+        # the operator clears the cause and re-arms: the rig works again
+        sim.motor.faults = MotorFaults()
+        sim.stimulator.faults = StimulatorFaults()
+        time.sleep(0.9 if "later" in fault else 0.0)  # let a late reply arrive before re-arming
+        sup.arm(protocol.stimulation.frequency_hz)
+        rig.move(-0.6, 1.5)  # from wherever the released arm came to rest, as `fesexo run` does
+        sup.set_pulse_widths({"biceps": 40e-6, "triceps": 0.0})
+        rig.hold(0.2)
+        assert sup.armed and not sup.tripped
+        sup.release()
+    finally:
+        cm.__exit__(None, None, None)
+
+
+def test_a_controller_returning_nan_stops_the_rig(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls = [0]
+    original = pd_module.PDController.__call__
+
+    def broken(self: Any, *args: Any) -> float:
+        calls[0] += 1
+        return float("nan") if calls[0] > 4321 else original(self, *args)
+
+    monkeypatch.setattr(pd_module.PDController, "__call__", broken)
+    stop, cm, sim, sup, _ = _run_with_fault(
+        protocol, calibrated[SUBJECTS[0]][1], SUBJECTS[0], "pd", lambda _rig: None, 10**9
+    )
+    try:
+        assert any(e.kind == "nan" for e in sup.events)
+        assert not sim.motor.enabled and not sim.outputs.delivering()
+        assert len(stop.trial.t) == 4321  # type: ignore[attr-defined]  # stopped at the first NaN
+    finally:
+        cm.__exit__(None, None, None)
