@@ -31,6 +31,16 @@ _STEP_GROUPS = {
 }
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def session_path(sessions_dir: Path, subject_id: str) -> Path:
     return Path(sessions_dir) / f"{subject_id}.h5"
 
@@ -133,6 +143,15 @@ class SessionStore:
     def __init__(self, path: Path, subject_id: str) -> None:
         self.path = Path(path)
         self.subject_id = subject_id
+        self._remove_stale_copies()
+
+    def _remove_stale_copies(self) -> None:
+        """A process killed in the middle of an update leaves its working copy behind; the file itself
+        is whole. Remove copies whose writer is gone."""
+        for tmp in self.path.parent.glob(f".{self.path.name}.*.tmp"):
+            pid = tmp.name[len(self.path.name) + 2 : -len(".tmp")]
+            if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+                tmp.unlink(missing_ok=True)
 
     @classmethod
     def create(

@@ -1,0 +1,140 @@
+"""Killed at random moments, `fesexo calibrate` and `fesexo run` never lose a finished step or trial.
+
+Each round snapshots what the session file holds (a digest per finished calibration step and per
+trial), starts the command, kills it after a random delay (SIGKILL mostly; SIGINT and SIGTERM
+too), then checks that the file opens with plain h5py, that everything finished before is still
+there and unchanged, and that only a trial in progress can be missing or marked aborted. The
+next command resumes; at the end calibration and the trials asked for complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+
+from tests.conftest import SUBJECTS
+
+pytestmark = pytest.mark.slow
+
+STEP_GROUPS = ("calibration/gravity", "calibration/recruitment", "calibration/torque_map")
+
+
+def _digest(item: h5py.Group | h5py.Dataset) -> str:
+    h = hashlib.sha256()
+
+    def visit(name: str, obj: Any) -> None:
+        h.update(name.encode())
+        for k in sorted(obj.attrs):
+            h.update(k.encode() + repr(obj.attrs[k]).encode())
+        if isinstance(obj, h5py.Dataset):
+            data = np.asarray(obj[()])
+            h.update(data.tobytes() if data.dtype.kind in "biuf" else repr(data.tolist()).encode())
+
+    visit("", item)
+    if isinstance(item, h5py.Group):
+        item.visititems(visit)
+    return h.hexdigest()
+
+
+def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
+    """Finished things in the file: name -> (status, digest)."""
+    if not path.exists():
+        return {}
+    with h5py.File(path, "r") as f:  # plain h5py, as any reader
+        out = {}
+        for g in STEP_GROUPS:
+            if g in f and f[g].attrs.get("complete", False):
+                out[g] = ("complete", _digest(f[g]))
+        for name, trial in f.get("trials", {}).items():
+            out[f"trials/{name}"] = (str(trial.attrs["status"]), _digest(trial))
+        return out
+
+
+def _start(args: list[str]) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "fesexo", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+
+def _round(
+    args: list[str], path: Path, delay_s: float, sig: signal.Signals
+) -> tuple[int | None, dict[str, Any]]:
+    before = _snapshot(path)
+    proc = _start(args)
+    time.sleep(delay_s)
+    proc.send_signal(sig)
+    code = proc.wait(timeout=120)
+    after = _snapshot(path)
+    for name, (status, digest) in before.items():
+        assert after.get(name) == (status, digest), f"{name} changed or vanished after {sig.name}"
+    new = {n: v for n, v in after.items() if n not in before}
+    aborted = [n for n, (status, _) in new.items() if status == "aborted"]
+    assert len(aborted) <= 1, f"more than the trial in progress was marked aborted: {aborted}"
+    if sig == signal.SIGKILL:
+        assert not aborted  # a killed process writes nothing more
+    return code, new
+
+
+def test_calibrate_and_run_survive_thirty_kills_and_resume(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(2026)
+    # calibration of a fresh subject, killed 12 times in its steps
+    sessions = tmp_path / "sessions"
+    sessions.mkdir()
+    subject = "K01"
+    cal_args = ["calibrate", "--subject", subject, "--sessions", str(sessions), "--yes"]
+    path = sessions / f"{subject}.h5"
+    signals = [signal.SIGKILL] * 8 + [signal.SIGINT, signal.SIGTERM] * 2
+    for sig in signals:
+        code, _ = _round(cal_args, path, float(rng.uniform(1.5, 6.0)), sig)
+        if sig != signal.SIGKILL and code not in (0,):
+            assert code == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig] or code == 1
+    done = subprocess.run(
+        [sys.executable, "-m", "fesexo", *cal_args], capture_output=True, text=True, check=False
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert all(g in _snapshot(path) for g in STEP_GROUPS)
+    # trials of a calibrated subject, killed 18 times during trials and their writing
+    subject = SUBJECTS[4]
+    shutil.copy(calibrated[subject][1], sessions / f"{subject}.h5")
+    path = sessions / f"{subject}.h5"
+    run_args = ["run", "--subject", subject, "--sessions", str(sessions), "--yes"]
+    signals = [signal.SIGKILL] * 12 + [signal.SIGINT, signal.SIGTERM] * 3
+    for sig in signals:
+        code, _new = _round(run_args, path, float(rng.uniform(2.0, 4.5)), sig)
+        if sig == signal.SIGINT and code is not None and code != 0:
+            assert code in (130, 1)  # 1: interrupted before the rig was armed (while loading)
+        if sig == signal.SIGTERM and code is not None and code != 0:
+            assert code in (143, -signal.SIGTERM)
+    done = subprocess.run(
+        [sys.executable, "-m", "fesexo", *run_args, "--trials", "2"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert not list(sessions.glob(".*.tmp"))  # working copies of killed writers are cleaned up
+    with h5py.File(path, "r") as f:
+        trials = list(f["trials"].values())
+        complete = [t for t in trials if t.attrs["status"] == "complete"]
+        assert len(complete) >= 2
+        slots = [int(t.attrs["schedule_index"]) for t in complete]
+        assert len(slots) == len(set(slots))  # no slot recorded twice as complete
+        for t in trials:
+            n = t["t"].shape[0]
+            assert all(t[name].shape[0] == n for name in ("theta", "tau_exo", "phase"))
