@@ -3,14 +3,18 @@
 Stages run on a calibrated virtual subject's stored raw data (the recruitment sequences and the
 torque-map points of its session file), through the same functions the wizard calls; each stage
 is repeated REPEATS times (median and p99 wall time; peak memory by tracemalloc). The report runs
-over the 10 subjects of the study benchmark (`bench/study.py`, run first if its sessions are not
-there), as `fesexo report --json` would (target: ≤ 5 s).
+over the 10 subjects of the study benchmark (`bench/study.py`), or over 10 copies (new subject ids)
+of the session files in a folder given on the command line; the whole command is timed too
+(target: ≤ 5 s).
 
-    python bench/calibration_and_report.py
+    python bench/calibration_and_report.py [SESSIONS_DIR]
 """
 
 from __future__ import annotations
 
+import resource
+import shutil
+import subprocess
 import sys
 import time
 import tracemalloc
@@ -99,13 +103,28 @@ def _muscle_stages(f: h5py.File, muscle: str, s: Any) -> dict[str, dict[str, flo
     return out
 
 
-def report_over_study() -> dict[str, float]:
-    sessions = WORK / "study" / "sessions"
-    if len(list(sessions.glob("*.h5"))) < STUDY_SUBJECTS:
-        from bench import study
+def _ten_session_files(source: Path) -> list[Path]:
+    """10 session files: the study's, or copies of the real ones in `source` under new subject ids."""
+    found = sorted(source.glob("*.h5"))
+    if not found:
+        raise SystemExit(f"no session files in {source}: run bench/study.py or give a folder of sessions")
+    if len(found) >= STUDY_SUBJECTS:
+        return found[:STUDY_SUBJECTS]
+    folder = WORK / "report10"
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    paths = []
+    for i in range(STUDY_SUBJECTS):
+        dest = folder / f"R{i + 1:02d}.h5"
+        shutil.copy(found[i % len(found)], dest)
+        with h5py.File(dest, "r+") as f:
+            f["subject"].attrs["id"] = dest.stem
+        paths.append(dest)
+    return paths
 
-        study.main()
-    paths = sorted(sessions.glob("*.h5"))[:STUDY_SUBJECTS]
+
+def report_over_study(source: Path) -> dict[str, float]:
+    paths = _ten_session_files(source)
     out_dir = WORK / "report-figures"
 
     def report() -> None:
@@ -114,11 +133,27 @@ def report_over_study() -> dict[str, float]:
     def report_with_figures() -> None:
         report_figures(build_report(paths), out_dir)
 
+    def command() -> None:
+        subprocess.run(
+            [sys.executable, "-m", "fesexo", "report", *map(str, paths), "--out", str(out_dir), "--json"],
+            capture_output=True,
+            check=True,
+        )
+
     return {
         "subjects": float(len(paths)),
+        "from_distinct_sessions": float(len(set(sorted(source.glob("*.h5"))[:STUDY_SUBJECTS]))),
         **{f"numbers {k}": v for k, v in measure(report, repeats=3).items()},
         **{f"numbers+figures {k}": v for k, v in measure(report_with_figures, repeats=3).items()},
+        **{f"fesexo report --json {k}": v for k, v in _command_stats(command).items()},
     }
+
+
+def _command_stats(command: Callable[[], None]) -> dict[str, float]:
+    """Wall time of the command; its peak memory is the child's resident set, not tracemalloc's."""
+    stats = measure(command, repeats=3)
+    stats["peak_mib"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return stats
 
 
 def main() -> dict[str, object]:
@@ -128,13 +163,14 @@ def main() -> dict[str, object]:
         ["stage", "median ms", "p99 ms", "peak MiB"],
         [[k, v["median_ms"], v["p99_ms"], v["peak_mib"]] for k, v in stages.items()],
     )
-    report = report_over_study()
+    source = Path(sys.argv[1]) if len(sys.argv) > 1 else WORK / "study" / "sessions"
+    report = report_over_study(source)
     table(
         f"fesexo report over {int(report['subjects'])} study subjects (target ≤ 5 s)",
         ["what", "median ms", "p99 ms", "peak MiB"],
         [
             [w, report[f"{w} median_ms"], report[f"{w} p99_ms"], report[f"{w} peak_mib"]]
-            for w in ("numbers", "numbers+figures")
+            for w in ("numbers", "numbers+figures", "fesexo report --json")
         ],
     )
     out = {"calibration_stages": stages, "report": report}

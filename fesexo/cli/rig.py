@@ -41,7 +41,14 @@ def connected_rig(
             )
         devices = open_devices(protocol, sim)
         stack.callback(devices.close)
-        yield sim, devices, supervise(protocol, devices)
+        supervisor = supervise(protocol, devices)
+        try:
+            yield sim, devices, supervisor
+        except BaseException as exc:
+            if supervisor.armed:  # whatever went wrong (a full disk, a bug), the rig is made safe first
+                supervisor.record("safe-state", f"stopped by {type(exc).__name__}: {exc}")
+                supervisor.safe_state()
+            raise
 
 
 @app.command("check")

@@ -149,3 +149,31 @@ def test_a_controller_returning_nan_stops_the_rig(
         assert len(stop.trial.t) == 4321  # type: ignore[attr-defined]  # stopped at the first NaN
     finally:
         cm.__exit__(None, None, None)
+
+
+def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls = [0]
+    original = pd_module.PDController.__call__
+
+    def slow(self: Any, *args: Any) -> float:
+        calls[0] += 1
+        if calls[0] > 800:
+            time.sleep(0.004)  # four periods of computation in a 1 ms loop
+        return original(self, *args)
+
+    monkeypatch.setattr(pd_module.PDController, "__call__", slow)
+    subject = SUBJECTS[1]
+    model = load_subject_model(calibrated[subject][1], subject, protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    with connected_rig(protocol, subject, realtime=True) as (sim, _devices, sup):
+        assert sim is not None
+        sup.arm(protocol.stimulation.frequency_hz)
+        rig = CalibrationRig(protocol, sup, paced=True)
+        with pytest.raises(SafetyStop, match="deadline") as caught:
+            run_trial(protocol, sup, rig.loop, "pd", model, trajectory)
+        assert not sim.motor.enabled and not sim.outputs.delivering()
+        trial = caught.value.trial  # type: ignore[attr-defined]
+        budget = protocol.safety.deadline_miss_budget
+        assert trial.status == "aborted" and 800 < len(trial.t) <= 800 + budget + 2

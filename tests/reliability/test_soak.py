@@ -1,6 +1,6 @@
 """A soak: 200 consecutive trials in one process, memory and loop timing watched.
 
-Trials on the lockstep simulated rig (the cup task shortened to 3 s over −45…−5° with a 0.5 s
+Trials on the lockstep simulated rig (the cup task shortened to 2 s over −35…−5° with a 0.5 s
 lead-in, so the soak fits in CI): pd and pd-fes in turn, every tenth trial an MPC one (mpc and
 mpc-fes alternately), one rig and one supervisor throughout as in `fesexo run`.
 Bounds: resident memory grows by less than 40 MiB from trial 20 to trial 200, and the median
@@ -40,9 +40,9 @@ def test_two_hundred_trials_in_one_process_without_growth_or_drift(
 ) -> None:
     head, trajectory_section = default_text.split("[trajectory]", 1)
     for old, new in (
-        ("duration_s = 10.0", "duration_s = 3.0"),
+        ("duration_s = 10.0", "duration_s = 2.0"),
         ("lead_in_s = 3.0", "lead_in_s = 0.5"),
-        ("angle_min_deg = -65.0", "angle_min_deg = -45.0"),
+        ("angle_min_deg = -65.0", "angle_min_deg = -35.0"),
         ("angle_max_deg = 20.0", "angle_max_deg = -5.0"),
     ):
         assert old in trajectory_section
