@@ -13,6 +13,7 @@ import select
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import Generic, TypeVar
 from typing import Protocol as Interface
 
 import serial
@@ -98,6 +99,57 @@ class SerialLink:
             self._port = None
 
 
+Reply = TypeVar("Reply")
+
+
+class OwedReplies(Generic[Reply]):
+    """The replies a driver is owed, in the order it asked, each with its deadline.
+
+    ``settle`` matches arriving replies to the oldest one owed; without blocking it returns as soon
+    as nothing more has arrived, so a 1 kHz loop can check acknowledgements without waiting. A reply
+    overdue raises (and nothing more is owed: after a lost reply the link's state is unknown); a
+    refusal raises through ``check``.
+    """
+
+    def __init__(
+        self,
+        timeout_s: float,
+        receive: Callable[[float], Reply | None],
+        answers: Callable[[Reply, object], bool],
+        check: Callable[[Reply, str], None],
+        late: Callable[[str], DeviceError],
+    ) -> None:
+        self.timeout_s = timeout_s
+        self._receive, self._answers, self._check, self._late = receive, answers, check, late
+        self._due: deque[tuple[object, str, float]] = deque()
+
+    def __bool__(self) -> bool:
+        return bool(self._due)
+
+    def expect(self, key: object, what: str) -> None:
+        self._due.append((key, what, time.monotonic() + self.timeout_s))
+
+    def clear(self) -> None:
+        self._due.clear()
+
+    def settle(self, block: bool) -> Reply | None:
+        """The last reply matched (None if none was); with block, waits until nothing is owed."""
+        last = None
+        while self._due:
+            key, what, deadline = self._due[0]
+            reply = self._receive(max(deadline - time.monotonic(), 0.0) if block else 0.0)
+            if reply is None:
+                if time.monotonic() < deadline and not block:
+                    return last
+                self._due.clear()
+                raise self._late(what)
+            if self._answers(reply, key):
+                self._due.popleft()
+                self._check(reply, what)
+                last = reply
+        return last
+
+
 class RehaStim2:
     """Hasomed RehaStim 2 in ScienceMode 2 (460800 baud, 8E1)."""
 
@@ -118,7 +170,16 @@ class RehaStim2:
         self.ack_timeout_s = ack_timeout_s
         self.handshake_timeout_s = handshake_timeout_s
         self.wait_for_updates = wait_for_updates
-        self._awaiting: deque[tuple[sm.Command, float]] = deque()  # acks still due, with deadlines
+        self._owed: OwedReplies[sm.Message] = OwedReplies(
+            ack_timeout_s,
+            self._receive,
+            lambda msg, command: isinstance(msg, sm.Ack) and msg.command == command,
+            self._check_ack,
+            lambda what: DeviceError(
+                f"stimulator did not acknowledge {what} within {self.ack_timeout_s * 1e3:.0f} ms",
+                hint="check the stimulator link",
+            ),
+        )
         self._reader = sm.FrameReader()
         self._packet = 0
         self._last_sent = 0.0
@@ -154,34 +215,17 @@ class RehaStim2:
             if time.monotonic() >= deadline:
                 return None
 
-    def _expect(self, command: sm.Command) -> None:
-        self._awaiting.append((command, time.monotonic() + self.ack_timeout_s))
-
-    def _settle(self, block: bool) -> None:
-        """Match arriving acks to those due, in order; with block, wait until none is due.
-        An ack overdue, a refusal or an error packet raises."""
-        while self._awaiting:
-            command, deadline = self._awaiting[0]
-            msg = self._receive(max(deadline - time.monotonic(), 0.0) if block else 0.0)
-            if msg is None:
-                if time.monotonic() < deadline and not block:
-                    return
-                self._awaiting.clear()  # after a lost ack the link's state is unknown: owe nothing more
-                raise DeviceError(
-                    f"stimulator did not acknowledge {command.name} within {self.ack_timeout_s * 1e3:.0f} ms",
-                    hint="check the stimulator link",
-                )
-            if isinstance(msg, sm.Ack) and msg.command == command:
-                self._awaiting.popleft()
-                if msg.result != sm.AckResult.OK:
-                    raise DeviceError(
-                        f"stimulator refused {command.name}: {msg.result.name.lower()}",
-                        hint="check pulse width, current and mode against the device limits",
-                    )
+    @staticmethod
+    def _check_ack(msg: sm.Message, what: str) -> None:
+        if isinstance(msg, sm.Ack) and msg.result != sm.AckResult.OK:
+            raise DeviceError(
+                f"stimulator refused {what}: {msg.result.name.lower()}",
+                hint="check pulse width, current and mode against the device limits",
+            )
 
     def _await_ack(self, command: sm.Command) -> None:
-        self._expect(command)
-        self._settle(block=True)
+        self._owed.expect(command, command.name)
+        self._owed.settle(block=True)
 
     def _handshake(self) -> None:
         deadline = time.monotonic() + self.handshake_timeout_s
@@ -219,12 +263,13 @@ class RehaStim2:
         for muscle, _ch in sorted(self.channels.items(), key=lambda kv: kv[1]):
             pw = self._pw_us(pw_s.get(muscle, 0.0))
             pulses.append(sm.ChannelPulse(0, pw, self._current_ma(muscle) if pw else 0))
-        self._settle(block=False)  # the previous update's ack, if it has come (late ones raise)
+        self._owed.settle(block=False)  # the previous update's ack, if it has come (late ones raise)
         self._send(sm.StartChannelListMode(tuple(pulses)))
         if self.wait_for_updates:
             self._await_ack(sm.Command.START_CHANNEL_LIST_MODE_ACK)
         else:
-            self._expect(sm.Command.START_CHANNEL_LIST_MODE_ACK)  # checked without blocking the loop
+            ack = sm.Command.START_CHANNEL_LIST_MODE_ACK
+            self._owed.expect(ack, ack.name)  # checked later, without blocking the loop
         self.running = True
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
@@ -235,14 +280,14 @@ class RehaStim2:
         """Send a Watchdog packet if nothing went out recently; check for unsolicited errors."""
         if self.clock() - self._last_sent >= KEEPALIVE_S:
             self._send(sm.Watchdog())
-        if self._awaiting:
-            self._settle(block=False)
+        if self._owed:
+            self._owed.settle(block=False)
         else:
             self._receive(0.0)
 
     def stop(self) -> None:
         self.running = False
-        self._awaiting.clear()  # stopping: only the stop's own ack matters now
+        self._owed.clear()  # stopping: only the stop's own ack matters now
         self._send(sm.StopChannelListMode())
         self._await_ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK)  # also settles any update still due
 
@@ -272,7 +317,16 @@ class UECU:
         self.clock = clock
         self.ack_timeout_s = ack_timeout_s
         self.wait_for_updates = wait_for_updates
-        self._awaiting: deque[tuple[int, str, float]] = deque()  # (reply type, what, deadline) still due
+        self._owed: OwedReplies[uecu.Reply] = OwedReplies(
+            ack_timeout_s,
+            self._replies,
+            lambda reply, kind: int(reply.type) == kind,
+            self._check_reply,
+            lambda what: DeviceError(
+                f"UECU did not answer {what} within {self.ack_timeout_s * 1e3:.0f} ms",
+                hint="check the UECU's serial link and power",
+            ),
+        )
         self._buf = bytearray()
         self._last_sent = 0.0
         self.channels: dict[str, int] = {}
@@ -312,37 +366,20 @@ class UECU:
         frame = uecu.encode_host(msg)
         self.link.write(frame)
         self._last_sent = self.clock()
-        self._awaiting.append((frame[2], type(msg).__name__, time.monotonic() + self.ack_timeout_s))
+        self._owed.expect(frame[2], type(msg).__name__)
 
-    def _settle(self, block: bool) -> uecu.Reply | None:
-        """Match arriving replies to those owed, in order; with block, wait until none is owed.
-        Returns the last reply matched; an overdue reply or a refusal raises."""
-        last = None
-        while self._awaiting:
-            kind, what, deadline = self._awaiting[0]
-            reply = self._replies(max(deadline - time.monotonic(), 0.0) if block else 0.0)
-            if reply is None:
-                if time.monotonic() < deadline and not block:
-                    return last
-                self._awaiting.clear()  # after a lost reply the link's state is unknown: owe nothing more
-                raise DeviceError(
-                    f"UECU did not answer {what} within {self.ack_timeout_s * 1e3:.0f} ms",
-                    hint="check the UECU's serial link and power",
-                )
-            if int(reply.type) == kind:
-                self._awaiting.popleft()
-                if reply.status != 0:
-                    raise DeviceError(
-                        f"UECU refused {what} (status {reply.status})",
-                        hint="check pulse width and amplitude against the channel limits",
-                    )
-                last = reply
-        return last
+    @staticmethod
+    def _check_reply(reply: uecu.Reply, what: str) -> None:
+        if reply.status != 0:
+            raise DeviceError(
+                f"UECU refused {what} (status {reply.status})",
+                hint="check pulse width and amplitude against the channel limits",
+            )
 
     def _request(self, msg: uecu.HostMessage) -> uecu.Reply:
         self._post(msg)
-        reply = self._settle(block=True)
-        assert reply is not None  # _settle(block=True) returns only once this request is answered
+        reply = self._owed.settle(block=True)
+        assert reply is not None  # settle(block=True) returns only once this request is answered
         return reply
 
     def _amplitude_ma(self, muscle: str) -> int:
@@ -368,13 +405,13 @@ class UECU:
         self._request(uecu.Sync(UECU_SYNC))
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> None:
-        self._settle(block=False)  # replies to the previous update, if they have come (late ones raise)
+        self._owed.settle(block=False)  # replies to the previous update, if they have come (late ones raise)
         for muscle, event in self.events.items():
             self._post(
                 uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
             )
         if self.wait_for_updates:
-            self._settle(block=True)
+            self._owed.settle(block=True)
         self.running = True
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
@@ -387,11 +424,11 @@ class UECU:
         """The UECU has no host watchdog; re-sending the sync keeps the link checked."""
         if self.clock() - self._last_sent >= KEEPALIVE_S:
             self._post(uecu.Sync(UECU_SYNC))
-        self._settle(block=bool(self.wait_for_updates))
+        self._owed.settle(block=self.wait_for_updates)
 
     def stop(self) -> None:
         self.running = False
-        self._awaiting.clear()  # stopping: only the halt's own reply matters now
+        self._owed.clear()  # stopping: only the halt's own reply matters now
         self._request(uecu.Halt(0))
 
     def close(self) -> None:

@@ -8,6 +8,7 @@ after the fault is cleared and the operator re-arms.
 from __future__ import annotations
 
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -42,13 +43,21 @@ def _set(target: str, name: str, value: Any) -> Inject:
     return inject
 
 
+def _jump_inwards(rig: SimulatedRig) -> None:
+    """An impossible 0.2 rad jump of the reading, toward the middle of the joint range (a jump out
+    of the range would be caught as a joint-limit stop first)."""
+    s = rig.protocol.safety
+    middle = 0.5 * (s.joint_min_rad + s.joint_max_rad)
+    rig.motor.faults.jump_rad = 0.2 if rig.body.theta_rad < middle else -0.2
+
+
 # fault -> (injection, condition to run, event kind expected, periods allowed from fault to stop)
 FAULTS: dict[str, tuple[Inject, str, str, int]] = {
     "dropped CAN reply": (_set("motor", "drop_replies", 1), "pd", "device", 1),
     "CAN silence longer than the motor timeout": (_set("motor", "drop_replies", 500), "pd-fes", "device", 1),
     "CAN reply later than the reply timeout": (_set("motor", "delay_s", 0.8), "pd", "device", 1),
     "motor error code": (_set("motor", "error_code", MotorFault.OVER_TEMPERATURE), "pd-fes", "device", 1),
-    "impossible encoder jump": (_set("motor", "jump_rad", 0.4), "pd", "encoder-jump", 1),
+    "impossible encoder jump": (_jump_inwards, "pd", "encoder-jump", 1),
     "frozen encoder": (_set("motor", "freeze", True), "pd", "stale-encoder", 40),
     "CRC-bad serial frame": (_set("stim", "garble_next", 1), "pd-fes", "stimulator", 60),
     "missing acknowledgement": (_set("stim", "drop_acks", 1), "pd-fes", "stimulator", 60),
@@ -91,7 +100,7 @@ def test_each_device_fault_reaches_the_safe_state_and_the_rig_can_be_rearmed(
 ) -> None:
     inject, condition, kind, allowed_periods = FAULTS[fault]
     subject = SUBJECTS[list(FAULTS).index(fault) % len(SUBJECTS)]
-    rng = np.random.default_rng(abs(hash(fault)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(fault.encode()))  # a random moment, the same in every run
     at_k = int(rng.integers(25, 110)) * 100  # a random moment of the functional task (every 0.1 s)
     stop, cm, sim, sup, rig = _run_with_fault(
         protocol, calibrated[subject][1], subject, condition, inject, at_k
