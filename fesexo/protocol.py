@@ -20,7 +20,7 @@ from fesexo.units import deg_to_rad, ma_to_a, us_to_s
 FORMAT_VERSION = 1
 CONDITIONS = ("pd", "pd-fes", "mpc", "mpc-fes")
 MUSCLES = ("biceps", "triceps")
-MPC_SOLVERS = ("qrqp", "osqp", "ipopt", "sqp")
+MPC_SOLVERS = ("daqp", "qrqp", "osqp", "ipopt", "sqp")
 RIG_KINDS = ("sim", "hardware")
 DEFAULT_PROTOCOL_NAME = "shared-control-elbow.toml"
 _NUMBER_LIMIT = 1e9  # any magnitude beyond this is a typo, not an experiment

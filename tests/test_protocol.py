@@ -92,7 +92,7 @@ BROKEN = [
     ("NaN", "kp_fes = 20.0", "kp_fes = nan", "control.pd_fes.kp_fes"),
     ("huge number", "rest_s = 300.0", "rest_s = 1e300", "schedule.rest_s"),
     ("unknown motor model", 'motor_model = "AK80-9"', 'motor_model = "AK99-1"', "rig.exo.motor_model"),
-    ("unknown solver", 'solver = "qrqp"', 'solver = "magic"', "control.mpc.solver"),
+    ("unknown solver", 'solver = "daqp"', 'solver = "magic"', "control.mpc.solver"),
     (
         "forgetting factor of one",
         "forgetting_factor = 0.95",

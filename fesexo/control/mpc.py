@@ -6,6 +6,10 @@ solves one QP over the horizon in multiple-shooting form: states [θ, θ̇, e] w
 integral e_i = λ e_(i−1) + T_s (θ_i − θ_d,i); inputs [τ_exo, τ_fes] with |τ_exo| ≤ τ_max and
 R_tri(θ_d,i) ≤ τ_fes ≤ R_bi(θ_d,i); cost Σ Q (y − r)² + P e² + R_m u² + R Δu². When the tracking
 error exceeds its threshold, the exo's input cost shifts toward the FES one, so accuracy is kept.
+
+Linearization, discretization, bounds, the solve and the warm-start shift are one
+CasADi function of one vector to one vector: converting arguments between numpy and CasADi costs
+more than a small QP (MPC.md), so a solve crosses that boundary once each way.
 """
 
 from __future__ import annotations
@@ -16,7 +20,6 @@ from typing import Any, cast
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import expm
 
 from fesexo.dynamics import PlantParams, casadi_dynamics, casadi_linearization
 from fesexo.protocol import MPCSettings
@@ -24,7 +27,13 @@ from fesexo.protocol import MPCSettings
 QP_SOLVERS: dict[str, dict[str, Any]] = {
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6}, "error_on_fail": False},
+    "daqp": {"error_on_fail": False},
 }
+# dense active-set solvers: given the condensed QP (inputs only, strictly convex, box bounds)
+CONDENSED_SOLVERS = frozenset({"daqp"})
+# a returned plan whose constraints are violated by more than this (rad, rad/s) counts as failed
+FEASIBILITY_TOL = 1e-4
+_NX, _NU = 3, 2
 
 
 @dataclass
@@ -33,6 +42,42 @@ class MPCResult:
     tau_fes_nm: float
     solve_time_s: float
     success: bool
+
+
+def _expm(m: ca.SX, order: int = 10, squarings: int = 4) -> ca.SX:
+    """exp(m) by scaled Taylor series and squaring, exact to rounding for ‖m‖ ≲ 2 (m is ≤ T_s A)."""
+    scaled = m / 2.0**squarings
+    term, total = ca.SX.eye(m.shape[0]), ca.SX.eye(m.shape[0])
+    for i in range(1, order + 1):
+        term = ca.mtimes(term, scaled) / i
+        total = total + term
+    for _ in range(squarings):
+        total = ca.mtimes(total, total)
+    return total
+
+
+def _nlp_solver(s: MPCSettings, problem: dict[str, Any]) -> ca.Function:
+    if s.solver == "ipopt":
+        opts = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "ipopt.warm_start_init_point": "yes",
+        }
+        return ca.nlpsol("mpc", "ipopt", problem, cast(Any, opts))
+    if s.solver == "sqp":
+        opts = {
+            "qpsol": "qrqp",
+            "qpsol_options": QP_SOLVERS["qrqp"],
+            "print_time": False,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "max_iter": 1,
+            "error_on_fail": False,
+        }
+        return ca.nlpsol("mpc", "sqpmethod", problem, cast(Any, opts))
+    return ca.qpsol("mpc", s.solver, problem, QP_SOLVERS[s.solver])
 
 
 @dataclass
@@ -49,68 +94,97 @@ class LinearMPC:
 
     def __post_init__(self) -> None:
         s, n = self.settings, self.settings.horizon
-        self._f = casadi_dynamics(self.plant)
-        self._jac = casadi_linearization(self.plant)
-        nx, nu = 3, 2
-        z = ca.SX.sym("z", (n + 1) * nx + n * nu)
+        nx, nu = _NX, _NU
+        # dense solvers take the condensed QP, sparse ones the multiple-shooting QP
+        self._nzx = 0 if s.solver in CONDENSED_SOLVERS else (n + 1) * nx
+        self._n, self._nz = n, self._nzx + n * nu
+        qp, qp_constraints = self._qp(s, n)
+        self._solver = _nlp_solver(s, qp)
+        self._ng = int(qp["g"].shape[0])
+        # packed input: x (2), e, u_prev (2), r_exo, θ_d (n+1), θ̇_d (n+1), lo (n), hi (n), warm (nz)
+        self._nw = 6 + 2 * (n + 1) + 2 * n + self._nz
+        w = ca.SX.sym("w", self._nw)
+        p, lbz, ubz, z0 = self._prepare(w)
+        prepare = ca.Function("mpc_prepare", [w], [p, lbz, ubz, z0])
+        w_mx = ca.MX.sym("w", self._nw)
+        p_mx, lbz_mx, ubz_mx, z0_mx = prepare(w_mx)
+        zero_g = ca.DM.zeros(self._ng)
+        z = self._solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx, lbg=zero_g, ubg=zero_g)["x"]
+        off = self._nzx
+        states = [z[nx:off], z[off - nx : off]] if off else []
+        shifted = ca.vertcat(*states, z[off + nu :], z[self._nz - nu :])
+        violation = ca.fmax(ca.mmax(lbz_mx - z), ca.mmax(z - ubz_mx))
+        if self._ng:  # multiple shooting: the dynamics must hold too
+            violation = ca.fmax(violation, ca.norm_inf(qp_constraints(z, p_mx)))
+        self._step = ca.Function("mpc_step", [w_mx], [ca.vertcat(z[off : off + nu], shifted, violation)])
+
+    def _qp(self, s: MPCSettings, n: int) -> tuple[dict[str, Any], ca.Function]:
+        """The horizon QP with parameters p, as a plain SX problem.
+
+        Multiple shooting: z = [x_0…x_N, u_0…u_(N−1)], the dynamics as equality constraints.
+        Condensed (dense solvers): z = [u_0…u_(N−1)], the states eliminated, bounds only.
+        """
+        nx, nu, nzx = _NX, _NU, self._nzx
+        z = ca.SX.sym("z", self._nz)
         # parameters: x0 (3), u_prev (2), Ad (4), Bd (4), cd (2), theta_d (n+1), theta_dot_d (n+1), r_exo (1)
         p = ca.SX.sym("p", 3 + 2 + 4 + 4 + 2 + 2 * (n + 1) + 1)
-        x = [z[k * nx : (k + 1) * nx] for k in range(n + 1)]
-        u = [z[(n + 1) * nx + k * nu : (n + 1) * nx + (k + 1) * nu] for k in range(n)]
+        u = [z[nzx + k * nu : nzx + (k + 1) * nu] for k in range(n)]
         x0, u_prev = p[0:3], p[3:5]
         ad, bd, cd = ca.reshape(p[5:9], 2, 2), ca.reshape(p[9:13], 2, 2), p[13:15]
         th_d, thd_d = p[15 : 16 + n], p[16 + n : 17 + 2 * n]
         r_exo = p[17 + 2 * n]
         lam, ts = s.forgetting_factor, s.sample_time_s
-        g = [x[0] - x0]
-        cost: Any = 0
+        g: list[ca.SX] = []
+        if nzx:
+            x = [z[k * nx : (k + 1) * nx] for k in range(n + 1)]
+            g.append(x[0] - x0)
+        else:
+            x = [x0]
         for k in range(n):
             nxt = ca.mtimes(ad, x[k][0:2]) + ca.mtimes(bd, u[k]) + cd
-            g.append(x[k + 1][0:2] - nxt)
-            g.append(x[k + 1][2] - (lam * x[k][2] + ts * (x[k + 1][0] - th_d[k + 1])))
+            if nzx:
+                g.append(x[k + 1][0:2] - nxt)
+                g.append(x[k + 1][2] - (lam * x[k][2] + ts * (x[k + 1][0] - th_d[k + 1])))
+            else:
+                x.append(ca.vertcat(nxt, lam * x[k][2] + ts * (nxt[0] - th_d[k + 1])))
+        cost: Any = 0
+        for k in range(n):
             err, derr = x[k + 1][0] - th_d[k + 1], x[k + 1][1] - thd_d[k + 1]
             du = u[k] - (u_prev if k == 0 else u[k - 1])
             cost += s.q_theta * err**2 + s.q_theta_dot * derr**2 + s.p_integral * x[k + 1][2] ** 2
             cost += r_exo * u[k][0] ** 2 + s.r_m_fes * u[k][1] ** 2
             cost += s.r_du_exo * du[0] ** 2 + s.r_du_fes * du[1] ** 2
-        problem: dict[str, Any] = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*g)}
-        if s.solver == "ipopt":
-            opts = {
-                "ipopt.print_level": 0,
-                "print_time": False,
-                "ipopt.sb": "yes",
-                "ipopt.warm_start_init_point": "yes",
-            }
-            self._solver = ca.nlpsol("mpc", "ipopt", problem, cast(Any, opts))
-        elif s.solver == "sqp":
-            opts = {
-                "qpsol": "qrqp",
-                "qpsol_options": QP_SOLVERS["qrqp"],
-                "print_time": False,
-                "print_header": False,
-                "print_iteration": False,
-                "print_status": False,
-                "max_iter": 1,
-                "error_on_fail": False,
-            }
-            self._solver = ca.nlpsol("mpc", "sqpmethod", problem, cast(Any, opts))
+        constraints = ca.vertcat(*g) if g else ca.SX(0, 1)
+        problem = {"x": z, "p": p, "f": cost, "g": constraints}
+        return problem, ca.Function("mpc_constraints", [z, p], [constraints])
+
+    def _prepare(self, w: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """From the packed input: QP parameters (the model discretized about now), bounds, warm start."""
+        s, n = self.settings, self._n
+        x_now, e, u_prev, r_exo = w[0:2], w[2], w[3:5], w[5]
+        th_d, thd_d = w[6 : 7 + n], w[7 + n : 8 + 2 * n]
+        lo, hi = w[8 + 2 * n : 8 + 3 * n], w[8 + 3 * n : 8 + 4 * n]
+        warm = w[8 + 4 * n :]
+        a, b = casadi_linearization(self.plant)(x_now, u_prev)
+        c = casadi_dynamics(self.plant)(x_now, u_prev) - ca.mtimes(a, x_now) - ca.mtimes(b, u_prev)
+        m = ca.SX.zeros(5, 5)
+        m[0:2, 0:2], m[0:2, 2:4], m[0:2, 4] = a, b, c
+        ed = _expm(m * s.sample_time_s)
+        p = ca.vertcat(
+            x_now, e, u_prev, ca.vec(ed[0:2, 0:2]), ca.vec(ed[0:2, 2:4]), ed[0:2, 4], th_d, thd_d, r_exo
+        )
+        tau_max = s.tau_exo_max_nm
+        if self.with_fes:
+            fes_lo, fes_hi = ca.fmin(lo, 0.0), ca.fmax(hi, 0.0)
         else:
-            self._solver = ca.qpsol("mpc", s.solver, problem, QP_SOLVERS[s.solver])
-        self._ng = int(ca.vertcat(*g).shape[0])
-        self._nz = int(z.shape[0])
-        self._n, self._nx, self._nu = n, nx, nu
+            fes_lo = fes_hi = ca.SX.zeros(n)
+        states_inf = ca.inf * ca.SX.ones(self._nzx)
+        lbz = ca.vertcat(-states_inf, ca.vec(ca.horzcat(-tau_max * ca.SX.ones(n), fes_lo).T))
+        ubz = ca.vertcat(states_inf, ca.vec(ca.horzcat(tau_max * ca.SX.ones(n), fes_hi).T))
+        return p, lbz, ubz, warm
 
     def reset(self) -> None:
         self._u_prev, self._e, self._shift, self._warm = np.zeros(2), 0.0, 0.0, None
-
-    def _discretize(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        a, b = (np.asarray(m, dtype=float) for m in self._jac(x, u))
-        f0 = np.asarray(self._f(x, u), dtype=float).ravel()
-        c = f0 - a @ x - b @ u  # affine term of the linearization
-        m = np.zeros((5, 5))
-        m[:2, :2], m[:2, 2:4], m[:2, 4] = a, b, c
-        e = expm(m * self.settings.sample_time_s)
-        return e[:2, :2], e[:2, 2:4], e[:2, 4]
 
     def solve(
         self,
@@ -124,45 +198,20 @@ class LinearMPC:
         """Inputs to apply now; references and FES bounds cover the N + 1 (N) samples ahead."""
         start = time.perf_counter()
         s, n = self.settings, self._n
-        x_now = np.array([theta_rad, theta_dot_rad_s])
         self._e = s.forgetting_factor * self._e + s.sample_time_s * (theta_rad - float(theta_d[0]))
-        ad, bd, cd = self._discretize(x_now, self._u_prev)
         error = abs(theta_rad - float(theta_d[0]))
         over = 1.0 if error > s.error_threshold_rad else 0.0
         self._shift += min(1.0, s.r_m_shift_rate * s.sample_time_s) * (over - self._shift)
         r_exo = s.r_m_exo * (1.0 - self._shift) + s.r_m_fes * self._shift if self.with_fes else 0.0
-        params = np.concatenate(
-            [
-                [theta_rad, theta_dot_rad_s, self._e],
-                self._u_prev,
-                ad.ravel(order="F"),
-                bd.ravel(order="F"),
-                cd,
-                theta_d,
-                theta_dot_d,
-                [r_exo],
-            ]
-        )
-        lbz, ubz = np.full(self._nz, -np.inf), np.full(self._nz, np.inf)
-        off = (n + 1) * self._nx
-        lbz[off::2], ubz[off::2] = -s.tau_exo_max_nm, s.tau_exo_max_nm
-        if self.with_fes:
-            lbz[off + 1 :: 2], ubz[off + 1 :: 2] = np.minimum(fes_lo_nm, 0.0), np.maximum(fes_hi_nm, 0.0)
-        else:
-            lbz[off + 1 :: 2] = ubz[off + 1 :: 2] = 0.0
-        args: dict[str, Any] = {"p": params, "lbx": lbz, "ubx": ubz, "lbg": 0.0, "ubg": 0.0}
-        if self._warm is not None:
-            args["x0"] = self._warm
-        sol = self._solver(**args)
-        z = np.asarray(sol["x"], dtype=float).ravel()
-        success = bool(self._solver.stats().get("success", True))
-        if not np.all(np.isfinite(z)):
-            z = np.full(self._nz, np.nan)
-        # shift the solution one stage for the next warm start
-        states, inputs = z[:off].reshape(n + 1, 3), z[off:].reshape(n, 2)
-        self._warm = np.concatenate(
-            [np.vstack([states[1:], states[-1:]]).ravel(), np.vstack([inputs[1:], inputs[-1:]]).ravel()]
-        )
-        u0 = inputs[0]
+        w = np.empty(self._nw)
+        w[0:6] = theta_rad, theta_dot_rad_s, self._e, self._u_prev[0], self._u_prev[1], r_exo
+        w[6 : 7 + n], w[7 + n : 8 + 2 * n] = theta_d, theta_dot_d
+        w[8 + 2 * n : 8 + 3 * n], w[8 + 3 * n : 8 + 4 * n] = fes_lo_nm, fes_hi_nm
+        w[8 + 4 * n :] = 0.0 if self._warm is None else self._warm
+        out = np.asarray(self._step(w)).ravel()
+        u0, self._warm, violation = out[0:_NU], out[_NU : _NU + self._nz], out[-1]
+        success = bool(np.all(np.isfinite(out)) and violation <= FEASIBILITY_TOL)
+        if not np.all(np.isfinite(self._warm)):
+            self._warm = None
         self._u_prev = np.nan_to_num(u0)
         return MPCResult(float(u0[0]), float(u0[1]), time.perf_counter() - start, success)

@@ -28,7 +28,13 @@ from fesexo.dynamics import PlantParams
 from fesexo.errors import DeviceError
 from fesexo.protocol import MPCSettings
 
+# θ, θ̇, θ_d ahead, θ̇_d ahead, FES lower and upper bounds ahead
 Request = tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def delay_samples(solve_time_s: float, period_s: float) -> int:
+    """Loop samples from a request to the sample where its result is applied (at least the next)."""
+    return max(1, math.ceil(solve_time_s / period_s))
 
 
 class InlineSolver:
@@ -43,11 +49,9 @@ class InlineSolver:
     def busy(self) -> bool:
         return self._pending is not None
 
-    def submit(self, k: int, request: Request) -> MPCResult:
-        result = self._mpc.solve(*request)
-        self._pending = result
-        self._ready_k = k + max(1, math.ceil(result.solve_time_s / self._period_s))
-        return result
+    def submit(self, k: int, request: Request) -> None:
+        self._pending = self._mpc.solve(*request)
+        self._ready_k = k + delay_samples(self._pending.solve_time_s, self._period_s)
 
     def poll(self, k: int) -> MPCResult | None:
         if self._pending is None or k < self._ready_k:

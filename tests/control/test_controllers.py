@@ -53,7 +53,7 @@ def test_allocation_warm_starts_from_the_last_activation() -> None:
     assert np.allclose(again, first, atol=1e-6)
 
 
-@pytest.mark.parametrize("solver", ["qrqp", "ipopt"])
+@pytest.mark.parametrize("solver", ["daqp", "qrqp", "ipopt"])
 def test_mpc_tracks_a_step_on_its_own_model_within_limits(protocol: Protocol, solver: str) -> None:
     import dataclasses
 

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from fesexo.calibration.procedures import CalibrationRig
@@ -13,6 +14,7 @@ from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.protocol import CONDITIONS, Protocol
 from fesexo.safety import supervise
+from fesexo.trial import solver as solver_module
 from fesexo.trial.model import load_subject_model
 from fesexo.trial.runner import TrialData, run_trial
 from fesexo.trial.trajectory import load_trajectory
@@ -74,7 +76,7 @@ def test_with_fes_the_exoskeleton_works_less(trials: dict[str, dict[str, TrialDa
 def test_ipopt_and_the_default_solver_track_alike(
     protocol: Protocol,
     calibrated: dict[str, tuple[dict[str, Any], Path]],
-    trials: dict[str, dict[str, TrialData]],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     subject = SUBJECTS[0]
     ipopt = dataclasses.replace(
@@ -83,9 +85,19 @@ def test_ipopt_and_the_default_solver_track_alike(
             protocol.control, mpc=dataclasses.replace(protocol.control.mpc, solver="ipopt")
         ),
     )
-    result = run_conditions(ipopt, subject, calibrated[subject][1], ("mpc-fes",))["mpc-fes"]
-    default = trials[subject]["mpc-fes"]
-    # IPOPT solves slower, and its input takes effect only when the solve is done (issue #5 asks
-    # for 5 %; with that latency honoured IPOPT lands 5–8 % worse, see the issue note)
-    assert result.rms_error_deg == pytest.approx(default.rms_error_deg, rel=0.10)
-    assert result.solve_time.max() > 0
+    path = calibrated[subject][1]
+
+    def both() -> tuple[TrialData, TrialData]:  # each on a fresh rig: the same subject state
+        return tuple(run_conditions(p, subject, path, ("mpc-fes",))["mpc-fes"] for p in (protocol, ipopt))  # type: ignore[return-value]
+
+    # latency honoured: IPOPT solves ~10× slower, so its inputs act later; it must not track better
+    default, slow = both()
+    assert default.rms_error_deg <= 1.05 * slow.rms_error_deg
+    assert default.mean_sq_tau_exo <= 1.05 * slow.mean_sq_tau_exo
+    solves = [np.median(d.solve_time[d.solve_time > 0]) for d in (default, slow)]
+    assert solves[1] > 3 * solves[0] > 0
+    # the same computation delay for both (one loop period): the same tracking, within 5 %
+    monkeypatch.setattr(solver_module, "delay_samples", lambda _solve_s, _period_s: 1)
+    default, slow = both()
+    assert slow.rms_error_deg == pytest.approx(default.rms_error_deg, rel=0.05)
+    assert slow.mean_sq_tau_exo == pytest.approx(default.mean_sq_tau_exo, rel=0.05)
