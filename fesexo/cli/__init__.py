@@ -14,12 +14,13 @@ from fesexo.cli import rig as rig_cli
 from fesexo.cli import run as run_cli
 from fesexo.cli import session as session_cli
 from fesexo.cli import study as study_cli
-from fesexo.cli.ui import options
+from fesexo.cli.ui import OneLineErrors, options
 
 app = typer.Typer(
     name="fesexo",
     help="Hybrid FES + exoskeleton elbow experiments: calibrate a subject, run the trials, report.",
     no_args_is_help=True,
+    cls=OneLineErrors,
     pretty_exceptions_enable=False,
     add_completion=False,
 )

@@ -135,10 +135,14 @@ def session_files(files: list[Path] | None, sessions: Path) -> list[Path]:
 def produce_report(paths: list[Path], out: Path, as_json: bool) -> int:
     """Read, print (or emit JSON) and draw the report; the exit code (2 when a file was skipped)."""
     report = build_report(paths)
+    if not report.subjects:  # one line naming what was wrong with each file
+        reasons = "; ".join(f"{path}: {why}" for path, why in report.skipped)
+        raise SessionError(
+            f"no readable session file to report ({reasons})",
+            hint="name session files that `fesexo calibrate` and `fesexo run` wrote",
+        )
     for path, why in report.skipped:
         err_console.print(f"[bold red]error:[/] skipped {path}: {why}", highlight=False, soft_wrap=True)
-    if not report.subjects:
-        raise SessionError("no readable session file to report", hint="check the files named above")
     figures = report_figures(report, out)
     if as_json:
         typer.echo(json.dumps(to_json(report), indent=2, allow_nan=False))

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable
-from typing import ParamSpec, TypeVar
+from typing import Any, NoReturn, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console
 from rich.markup import escape
+from typer.core import TyperGroup
 
-from fesexo.errors import FesexoError
+from fesexo.errors import ConfigError, FesexoError
 
 console = Console()
 err_console = Console(stderr=True)
@@ -48,3 +50,31 @@ def guarded(func: Callable[P, R]) -> Callable[P, R]:
             raise typer.Exit(exc.exit_code) from None
 
     return wrapper
+
+
+class OneLineErrors(TyperGroup):
+    """The root command group: wrong arguments get fesexo's one error line (Typer draws a box)."""
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except typer.Abort:
+            err_console.print("[bold red]aborted[/]")
+            sys.exit(1)
+        except typer.TyperException as exc:  # a usage error (click's ClickException family)
+            _usage_error(exc)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+def _usage_error(exc: typer.TyperException) -> NoReturn:
+    code = int(getattr(exc, "exit_code", 2))
+    if type(exc).__name__ == "NoArgsIsHelpError":  # a bare group: its help is the answer
+        typer.echo(exc.format_message())  # type: ignore[attr-defined]
+        sys.exit(code)
+    ctx = getattr(exc, "ctx", None)
+    where = ctx.command_path if ctx is not None else "fesexo"
+    message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+    print_error(ConfigError(message, hint=f"see '{where} --help'"))
+    sys.exit(code)

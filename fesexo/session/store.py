@@ -9,6 +9,7 @@ a consistent view. Readers need only h5py; every dataset carries its unit.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -20,7 +21,7 @@ import h5py
 import numpy as np
 
 from fesexo import __version__
-from fesexo.errors import SessionError
+from fesexo.errors import ConfigError, SessionError
 
 FORMAT_VERSION = 1
 STEPS = ("gravity", "recruitment", "torque-map")
@@ -41,7 +42,16 @@ def _alive(pid: int) -> bool:
     return True
 
 
+SUBJECT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
+
+
 def session_path(sessions_dir: Path, subject_id: str) -> Path:
+    """The subject's session file; the id must be a plain name (it becomes a file name)."""
+    if not SUBJECT_ID.fullmatch(subject_id):
+        raise ConfigError(
+            f"subject id {subject_id!r} is not a plain name",
+            hint="use 1–32 letters, digits, '-' or '_', starting with a letter or digit (e.g. S01)",
+        )
     return Path(sessions_dir) / f"{subject_id}.h5"
 
 

@@ -7,16 +7,22 @@ after the fault is cleared and the operator re-arms.
 
 from __future__ import annotations
 
+import shutil
 import time
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from fesexo.calibration.procedures import CalibrationRig
+from fesexo.cli import app
+from fesexo.cli import run as cli_run
 from fesexo.cli.rig import connected_rig
 from fesexo.control import pd as pd_module
 from fesexo.errors import SafetyStop
@@ -94,14 +100,19 @@ def _run_with_fault(
     return caught.value, cm, sim, sup, rig
 
 
+def _subject_and_moment(fault: str) -> tuple[str, int]:
+    """The subject a fault is tried on and the sample it strikes at: a random moment of the
+    functional task (on a 0.1 s grid), the same in every run."""
+    rng = np.random.default_rng(zlib.crc32(fault.encode()))
+    return SUBJECTS[list(FAULTS).index(fault) % len(SUBJECTS)], int(rng.integers(25, 110)) * 100
+
+
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_each_device_fault_reaches_the_safe_state_and_the_rig_can_be_rearmed(
     fault: str, calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol
 ) -> None:
     inject, condition, kind, allowed_periods = FAULTS[fault]
-    subject = SUBJECTS[list(FAULTS).index(fault) % len(SUBJECTS)]
-    rng = np.random.default_rng(zlib.crc32(fault.encode()))  # a random moment, the same in every run
-    at_k = int(rng.integers(25, 110)) * 100  # a random moment of the functional task (every 0.1 s)
+    subject, at_k = _subject_and_moment(fault)
     stop, cm, sim, sup, rig = _run_with_fault(
         protocol, calibrated[subject][1], subject, condition, inject, at_k
     )
@@ -136,6 +147,61 @@ def test_each_device_fault_reaches_the_safe_state_and_the_rig_can_be_rearmed(
         sup.release()
     finally:
         cm.__exit__(None, None, None)
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and_the_trial_is_run_again(
+    fault: str,
+    calibrated: dict[str, tuple[dict[str, Any], Path]],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    inject, condition, kind, _ = FAULTS[fault]
+    subject, at_k = _subject_and_moment(fault)
+    path = tmp_path / f"{subject}.h5"
+    shutil.copy(calibrated[subject][1], path)
+    rigs: list[SimulatedRig] = []
+    real_connected_rig, real_run_trial = cli_run.connected_rig, cli_run.run_trial
+
+    @contextmanager
+    def capturing_rig(*args: Any, **kwargs: Any) -> Iterator[Any]:
+        with real_connected_rig(*args, **kwargs) as triple:
+            rigs.append(triple[0])
+            yield triple
+
+    def run_trial_with_fault(*args: Any) -> Any:
+        live_view, done = args[6], [False]
+
+        def on_sample(k: int, data: Any) -> None:
+            if k >= at_k and not done[0]:
+                done[0] = True
+                inject(rigs[-1])
+            live_view(k, data)
+
+        return real_run_trial(*args[:6], on_sample)
+
+    monkeypatch.setattr(cli_run, "connected_rig", capturing_rig)
+    monkeypatch.setattr(cli_run, "run_trial", run_trial_with_fault)
+    command = ["run", "--subject", subject, "--sessions", str(tmp_path), "--condition", condition, "--yes"]
+    failed = CliRunner().invoke(app, command)
+    assert failed.exit_code == 3, failed.output  # a safety stop
+    lines = [line for line in failed.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and "fix:" in lines[0], failed.stderr
+    assert not rigs[-1].motor.enabled and not rigs[-1].outputs.delivering()
+    with h5py.File(path, "r") as f:  # plain h5py: what any reader sees
+        trial = f["trials/01"]
+        assert trial.attrs["status"] == "aborted" and trial.attrs["condition"] == condition
+        assert at_k <= trial["t"].shape[0] < 13_001  # the partial data, up to the stop
+        kinds = [k.decode() if isinstance(k, bytes) else k for k in f["events/kind"][:]]
+        assert kind in kinds, kinds
+        slot = int(trial.attrs["schedule_index"])
+    monkeypatch.undo()  # the operator clears the cause and runs again: the aborted trial is repeated
+    again = CliRunner().invoke(app, command)
+    assert again.exit_code == 0, again.output
+    with h5py.File(path, "r") as f:
+        assert f["trials/02"].attrs["status"] == "complete"
+        assert int(f["trials/02"].attrs["schedule_index"]) == slot
+        assert f["trials/01"].attrs["status"] == "aborted"  # kept
 
 
 def test_a_controller_returning_nan_stops_the_rig(
