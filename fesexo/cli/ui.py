@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, ParamSpec, TypeVar
 
 import typer
@@ -55,11 +55,24 @@ def guarded(func: Callable[P, R]) -> Callable[P, R]:
 class OneLineErrors(TyperGroup):
     """The root command group: wrong arguments get fesexo's one error line (Typer draws a box)."""
 
-    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
+        def run() -> Any:
+            return super(OneLineErrors, self).main(
+                args, prog_name, complete_var, False, windows_expand_args, **extra
+            )
+
         if not standalone_mode:
-            return super().main(*args, standalone_mode=False, **kwargs)
+            return run()
         try:
-            code = super().main(*args, standalone_mode=False, **kwargs)
+            code = run()
         except typer.Abort:
             err_console.print("[bold red]aborted[/]")
             sys.exit(1)
@@ -71,7 +84,7 @@ class OneLineErrors(TyperGroup):
 def _usage_error(exc: typer.TyperException) -> NoReturn:
     code = int(getattr(exc, "exit_code", 2))
     if type(exc).__name__ == "NoArgsIsHelpError":  # a bare group: its help is the answer
-        typer.echo(exc.format_message())  # type: ignore[attr-defined]
+        typer.echo(exc.format_message())
         sys.exit(code)
     ctx = getattr(exc, "ctx", None)
     where = ctx.command_path if ctx is not None else "fesexo"
