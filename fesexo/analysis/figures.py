@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -54,8 +55,14 @@ def position_figure(subjects: list[SubjectResults], out: Path) -> list[Path]:
         ax.set_xlabel("time into the task (s)")
     for ax in axes[:, 0]:
         ax.set_ylabel("elbow angle (deg)")
-    axes[0, 0].legend(fontsize=8, loc="best")
+    _legend(axes[0, 0], fontsize=8, loc="best")
     return _save(fig, out, "position")
+
+
+def _legend(ax: Any, **kwargs: Any) -> None:
+    """A legend when something was drawn (a session without complete trials draws nothing)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
 
 
 def torque_figure(subjects: list[SubjectResults], out: Path) -> list[Path]:
@@ -73,7 +80,7 @@ def torque_figure(subjects: list[SubjectResults], out: Path) -> list[Path]:
     )
     for ax in (ax_exo, ax_fes):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, ncol=4)
+        _legend(ax, fontsize=8, ncol=4)
     return _save(fig, out, "torque")
 
 

@@ -1,4 +1,5 @@
-"""Readers never disturb a run: h5py readers and `fesexo session show` while `fesexo run` writes."""
+"""Readers never disturb a writer: h5py, `fesexo session show` and `fesexo report` while
+`fesexo run` or `fesexo calibrate` writes the same session file."""
 
 from __future__ import annotations
 
@@ -19,17 +20,8 @@ from tests.conftest import SUBJECTS
 pytestmark = pytest.mark.slow
 
 
-def test_readers_see_whole_files_while_trials_are_written(
-    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
-) -> None:
-    subject = SUBJECTS[0]
-    shutil.copy(calibrated[subject][1], tmp_path / f"{subject}.h5")
-    path = tmp_path / f"{subject}.h5"
-    writer = subprocess.Popen(
-        [sys.executable, "-m", "fesexo", "run", "--subject", subject, "--sessions", str(tmp_path), "--yes",
-         "--trials", "4"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+def _read_while(writer: subprocess.Popen[str], path: Path, subject: str, out: Path) -> tuple[int, set[str]]:
+    """Read the file every way a user can until the writer exits; every read must see a whole file."""
     runner = CliRunner()
     reads, seen = 0, set()
     while writer.poll() is None:
@@ -38,11 +30,48 @@ def test_readers_see_whole_files_while_trials_are_written(
                 n = trial["t"].shape[0]
                 assert all(trial[k].shape[0] == n for k in ("theta", "theta_d", "tau_exo", "phase", "flags"))
                 seen.add(name)
-            reads += 1
-        shown = runner.invoke(app, ["session", "show", subject, "--sessions", str(tmp_path), "--json"])
+            seen.update(f"calibration/{step}" for step in f.get("calibration", {}))
+        shown = runner.invoke(app, ["session", "show", subject, "--sessions", str(path.parent), "--json"])
         assert shown.exit_code == 0, shown.output
         assert json.loads(shown.stdout)["subject"] == subject
+        if reads % 3 == 0:
+            reported = runner.invoke(app, ["report", str(path), "--out", str(out), "--json"])
+            assert reported.exit_code == 0, reported.output
+            assert subject in {s["subject"] for s in json.loads(reported.stdout)["subjects"]}
+        reads += 1
+    return reads, seen
+
+
+def test_readers_see_whole_files_while_trials_are_written(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    subject = SUBJECTS[0]
+    path = tmp_path / f"{subject}.h5"
+    shutil.copy(calibrated[subject][1], path)
+    writer = subprocess.Popen(
+        [sys.executable, "-m", "fesexo", "run", "--subject", subject, "--sessions", str(tmp_path), "--yes",
+         "--trials", "4"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    reads, seen = _read_while(writer, path, subject, tmp_path / "reports")
     assert writer.returncode == 0, writer.stderr.read() if writer.stderr else ""
-    assert reads > 5 and len(seen) >= 2  # the readers ran throughout and saw trials appear
+    trials = {name for name in seen if not name.startswith("calibration/")}
+    assert reads > 5 and len(trials) >= 2  # the readers ran throughout and saw trials appear
     with h5py.File(path, "r") as f:
         assert sum(1 for t in f["trials"].values() if t.attrs["status"] == "complete") == 4
+
+
+def test_readers_see_whole_files_while_a_calibration_step_is_written(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    subject = SUBJECTS[1]
+    path = tmp_path / f"{subject}.h5"
+    shutil.copy(calibrated[subject][1], path)
+    writer = subprocess.Popen(
+        [sys.executable, "-m", "fesexo", "calibrate", "--subject", subject, "--sessions", str(tmp_path),
+         "--yes", "--step", "recruitment", "--redo"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    reads, seen = _read_while(writer, path, subject, tmp_path / "reports")
+    assert writer.returncode == 0, writer.stderr.read() if writer.stderr else ""
+    assert reads > 3 and "calibration/recruitment" in seen

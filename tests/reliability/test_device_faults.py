@@ -187,13 +187,18 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
     assert failed.exit_code == 3, failed.output  # a safety stop
     lines = [line for line in failed.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and "fix:" in lines[0], failed.stderr
-    assert not rigs[-1].motor.enabled and not rigs[-1].outputs.delivering()
+    assert not rigs[-1].motor.enabled
+    hung = fault == "stimulator falls silent"  # only its own watchdog can stop it (tested above)
+    assert hung or not rigs[-1].outputs.delivering()
     with h5py.File(path, "r") as f:  # plain h5py: what any reader sees
         trial = f["trials/01"]
         assert trial.attrs["status"] == "aborted" and trial.attrs["condition"] == condition
         assert at_k <= trial["t"].shape[0] < 13_001  # the partial data, up to the stop
-        kinds = [k.decode() if isinstance(k, bytes) else k for k in f["events/kind"][:]]
-        assert kind in kinds, kinds
+        events = [
+            (k.decode(), d.decode()) for k, d in zip(f["events/kind"][:], f["events/detail"][:], strict=True)
+        ]
+        assert kind in {k for k, _ in events}, events
+        assert not hung or any(k == "safe-state" and "stimulator" in d for k, d in events), events
         slot = int(trial.attrs["schedule_index"])
     monkeypatch.undo()  # the operator clears the cause and runs again: the aborted trial is repeated
     again = CliRunner().invoke(app, command)
