@@ -18,6 +18,7 @@ from fesexo.safety import Supervisor
 
 TorqueLaw = Callable[[float, JointState], float]
 PulseLaw = Callable[[float, JointState], dict[str, float]]
+IdleWork = Callable[[float, JointState], None]
 
 
 @dataclass
@@ -70,8 +71,12 @@ class ControlLoop:
         self.samples_done = 0  # of the last run, also when it was stopped by an exception
 
     def run(self, duration_s: float, torque: TorqueLaw, pulses: PulseLaw | None = None,
-            into: Recording | None = None) -> Recording:  # fmt: skip
-        """Run for duration_s; samples go to ``into`` if given (kept by the caller if a stop interrupts)."""
+            into: Recording | None = None, after: IdleWork | None = None) -> Recording:  # fmt: skip
+        """Run for duration_s; samples go to ``into`` if given (kept by the caller if a stop interrupts).
+
+        ``after`` runs once the sample's torque is commanded: work that may start in the rest of the
+        period (handing the MPC its request, so the solver's process wakes while the loop sleeps).
+        """
         n = max(1, round(duration_s / self.period_s))
         rec = into if into is not None else Recording.empty(n)
         state = self.supervisor.exo.last
@@ -92,6 +97,8 @@ class ControlLoop:
             rec.t[k], rec.theta[k], rec.theta_dot[k] = t, state.theta_rad, state.theta_dot_rad_s
             rec.tau_exo[k], rec.tau_cmd[k] = state.tau_exo_nm, tau
             rec.pw_biceps[k], rec.pw_triceps[k] = pw.get("biceps", 0.0), pw.get("triceps", 0.0)
+            if after is not None:
+                after(t, state)
             if self.paced:
                 next_tick += self.period_s
                 late = time.perf_counter() - next_tick

@@ -27,7 +27,7 @@ from fesexo.hardware.exo_can import JointState
 from fesexo.loop import ControlLoop, Recording
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor
-from fesexo.trial.solver import InlineSolver, ProcessSolver, wait_ready
+from fesexo.trial.solver import InlineSolver, ProcessSolver, Request, wait_ready
 from fesexo.trial.trajectory import PHASE_TASK, Trajectory
 
 FLAG_SOLVER_FAILED = 1
@@ -184,6 +184,7 @@ def run_trial(
         np.interp(ref["theta_d"], lookup.grid, lookup.tri),
     )
     fes_every = max(1, round(c.fes_update_period_s / dt))
+    requests: list[Request] = []  # the MPC request of this sample, submitted after its command
     state_cell: dict[str, float] = {
         "tau_exo": 0.0,
         "tau_fes": 0.0,
@@ -213,15 +214,16 @@ def run_trial(
                     data.flags[k] |= FLAG_SOLVER_BUSY  # the previous solve is still running: skip this tick
                 else:
                     idx = np.minimum(k + horizon_index, n - 1)
-                    request = (
-                        st.theta_rad,
-                        st.theta_dot_rad_s,
-                        ref["theta_d"][idx],
-                        ref["theta_dot_d"][idx],
-                        r_tri_ref[idx[1:]],
-                        r_bi_ref[idx[1:]],
+                    requests.append(
+                        (
+                            st.theta_rad,
+                            st.theta_dot_rad_s,
+                            ref["theta_d"][idx],
+                            ref["theta_dot_d"][idx],
+                            r_tri_ref[idx[1:]],
+                            r_bi_ref[idx[1:]],
+                        )
                     )
-                    solver.submit(k, request)
                     state_cell["asked_k"] = k
             tau = state_cell["tau_exo"]
         data.tau_exo[k] = st.tau_exo_nm
@@ -230,6 +232,11 @@ def run_trial(
         if on_sample is not None and k % 100 == 0:
             on_sample(k, data)
         return tau
+
+    def submit(t: float, _st: JointState) -> None:
+        """Once this sample's torque is out: hand the solver the request taken at its start."""
+        if requests and solver is not None:
+            solver.submit(min(round(t / dt), n - 1), requests.pop())
 
     def pulses(t: float, st: JointState) -> dict[str, float]:
         if not fes:
@@ -260,7 +267,7 @@ def run_trial(
                 lambda: loop.run(0.05, lambda _t, st: pd(st.theta_rad, st.theta_dot_rad_s, theta_start)),
             )
         supervisor.begin_trial()
-        loop.run(n * dt, torque, pulses, into=recording)
+        loop.run(n * dt, torque, pulses, into=recording, after=submit if solver is not None else None)
     except BaseException as exc:
         done = loop.samples_done
         data = _fill(data, recording).head(done)

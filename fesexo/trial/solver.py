@@ -63,16 +63,35 @@ class InlineSolver:
         pass
 
 
+def _pack(request: Request) -> bytes:
+    """A request as one float64 buffer (pickling a tuple of arrays costs the loop ~10× more)."""
+    theta, theta_dot, *ahead = request
+    return np.concatenate([[theta, theta_dot], *ahead]).tobytes()
+
+
+def _unpack(buffer: bytes, horizon: int) -> Request:
+    v = np.frombuffer(buffer, dtype=float)
+    n1 = horizon + 1
+    return (
+        float(v[0]),
+        float(v[1]),
+        v[2 : 2 + n1],
+        v[2 + n1 : 2 + 2 * n1],
+        v[2 + 2 * n1 : 2 + 2 * n1 + horizon],
+        v[2 + 2 * n1 + horizon :],
+    )
+
+
 def _serve(conn: Connection, plant: PlantParams, settings: MPCSettings, with_fes: bool) -> None:
     """Worker process: build the MPC once, then answer each request with its result."""
     mpc = LinearMPC(plant, settings, with_fes=with_fes)
-    conn.send("ready")
+    conn.send_bytes(b"ready")
     while True:
-        request = conn.recv()
-        if request is None:
+        buffer = conn.recv_bytes()
+        if not buffer:  # the loop is done
             return
-        r = mpc.solve(*request)
-        conn.send((r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success))
+        r = mpc.solve(*_unpack(buffer, settings.horizon))
+        conn.send_bytes(np.array([r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success]).tobytes())
 
 
 class ProcessSolver:
@@ -89,10 +108,16 @@ class ProcessSolver:
         self._busy = False
         self._sent_at = 0.0
 
+    def _receive(self, what: str) -> bytes:
+        try:
+            return self._conn.recv_bytes()
+        except (EOFError, OSError) as exc:  # the worker is gone (crashed, killed, out of memory)
+            raise DeviceError(f"the MPC worker process {what}", hint="rerun the trial; see --debug") from exc
+
     def ready(self) -> bool:
         """True once the worker has built its solver (call until it is, holding the arm meanwhile)."""
         if self._conn.poll():
-            if self._conn.recv() != "ready":
+            if self._receive("died while starting") != b"ready":
                 raise DeviceError("the MPC worker process did not start", hint="rerun with --debug")
             return True
         if not self._proc.is_alive():
@@ -103,7 +128,10 @@ class ProcessSolver:
         return self._busy
 
     def submit(self, k: int, request: Request) -> None:
-        self._conn.send(request)
+        try:
+            self._conn.send_bytes(_pack(request))
+        except OSError as exc:  # BrokenPipeError: the worker is gone
+            raise DeviceError("the MPC worker process died", hint="rerun the trial; see --debug") from exc
         self._busy = True
         self._sent_at = time.perf_counter()
 
@@ -114,14 +142,14 @@ class ProcessSolver:
             if not self._proc.is_alive():
                 raise DeviceError("the MPC worker process died", hint="rerun the trial; see --debug")
             return None
-        tau_exo, tau_fes, _solve_s, success = self._conn.recv()
+        tau_exo, tau_fes, _solve_s, success = np.frombuffer(self._receive("died"), dtype=float)
         self._busy = False
         # the latency that matters on a wall-clock rig: from request to result in the loop
-        return MPCResult(tau_exo, tau_fes, time.perf_counter() - self._sent_at, success)
+        return MPCResult(float(tau_exo), float(tau_fes), time.perf_counter() - self._sent_at, bool(success))
 
     def close(self) -> None:
         with contextlib.suppress(BrokenPipeError, OSError):  # the worker is gone already: nothing to stop
-            self._conn.send(None)
+            self._conn.send_bytes(b"")
         self._proc.join(timeout=2.0)
         if self._proc.is_alive():
             self._proc.kill()

@@ -1,0 +1,79 @@
+"""When MPC solutions take effect: the worker process answers what the inline solver answers,
+never blocks the loop, and a dead worker is a clear device error."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from fesexo.control.mpc import LinearMPC
+from fesexo.dynamics import PlantParams
+from fesexo.errors import DeviceError
+from fesexo.protocol import Protocol
+from fesexo.trial.solver import InlineSolver, ProcessSolver, Request, delay_samples
+
+PLANT = PlantParams(0.1, 2.5, -0.7, 0.18, 0.039)
+
+
+def _request(n: int, target: float) -> Request:
+    return (-0.7, 0.1, np.full(n + 1, target), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9))
+
+
+def _ready(solver: ProcessSolver) -> None:
+    deadline = time.monotonic() + 60.0
+    while not solver.ready():
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+
+
+def _result(solver: ProcessSolver, k: int) -> object:
+    deadline = time.monotonic() + 10.0
+    while (result := solver.poll(k)) is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.0005)
+    return result
+
+
+def test_the_worker_process_answers_what_the_mpc_answers_in_process(protocol: Protocol) -> None:
+    n = protocol.control.mpc.horizon
+    reference = LinearMPC(PLANT, protocol.control.mpc, with_fes=True)
+    solver = ProcessSolver(PLANT, protocol.control.mpc, with_fes=True)
+    try:
+        _ready(solver)
+        for k, target in enumerate([-0.5, -0.45, -0.4]):  # successive solves share the warm start
+            expected = reference.solve(*_request(n, target))
+            started = time.perf_counter()
+            solver.submit(k, _request(n, target))
+            assert time.perf_counter() - started < 0.005  # handing over the request does not wait
+            assert solver.busy()
+            result = _result(solver, k)
+            assert result.tau_exo_nm == pytest.approx(expected.tau_exo_nm, abs=1e-9)  # type: ignore[attr-defined]
+            assert result.tau_fes_nm == pytest.approx(expected.tau_fes_nm, abs=1e-9)  # type: ignore[attr-defined]
+            assert result.success and not solver.busy()  # type: ignore[attr-defined]
+    finally:
+        solver.close()
+
+
+def test_a_dead_worker_is_a_device_error_not_a_hang(protocol: Protocol) -> None:
+    solver = ProcessSolver(PLANT, protocol.control.mpc, with_fes=False)
+    try:
+        _ready(solver)
+        solver._proc.kill()  # the worker crashes (out of memory, a bug in a solver library)
+        solver._proc.join(5.0)
+        with pytest.raises(DeviceError, match="MPC worker process died"):
+            solver.submit(0, _request(protocol.control.mpc.horizon, -0.5))
+            _result(solver, 0)
+    finally:
+        solver.close()
+
+
+def test_in_lockstep_a_solution_takes_effect_after_its_solve_time(protocol: Protocol) -> None:
+    solver = InlineSolver(PLANT, protocol.control.mpc, with_fes=True, period_s=1e-3)
+    solver.submit(100, _request(protocol.control.mpc.horizon, -0.5))
+    ready_k = 100 + delay_samples(solver._pending.solve_time_s, 1e-3)  # type: ignore[union-attr]
+    assert all(solver.poll(k) is None for k in range(100, ready_k))
+    assert solver.busy()
+    assert solver.poll(ready_k) is not None and not solver.busy()
+    assert delay_samples(0.0, 1e-3) == 1 and delay_samples(2.5e-3, 1e-3) == 3
