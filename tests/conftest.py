@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -36,9 +37,15 @@ def write_protocol(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
 SUBJECTS = ["S11", "S12", "S13", "S14", "S15"]  # tuning used S01–S08; these virtual subjects are fresh
 
 
-def _fesexo(*args: str) -> subprocess.CompletedProcess[str]:
+def fesexo_cli(*args: str, timeout_s: float = 900.0) -> subprocess.CompletedProcess[str]:
+    """`python -m fesexo ARGS` in a fresh process, as an operator runs it (wide terminal, output kept)."""
     return subprocess.run(
-        [sys.executable, "-m", "fesexo", *args], capture_output=True, text=True, check=False, timeout=900
+        [sys.executable, "-m", "fesexo", *args],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=timeout_s,
+        env={**os.environ, "COLUMNS": "200"},
     )
 
 
@@ -47,9 +54,9 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict
     sessions = tmp_path_factory.mktemp("sessions")
 
     def run(subject: str) -> tuple[str, dict[str, Any]]:
-        done = _fesexo("calibrate", "--subject", subject, "--sessions", str(sessions), "--yes")
+        done = fesexo_cli("calibrate", "--subject", subject, "--sessions", str(sessions), "--yes")
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-        shown = _fesexo("session", "show", subject, "--sessions", str(sessions), "--json")
+        shown = fesexo_cli("session", "show", subject, "--sessions", str(sessions), "--json")
         assert shown.returncode == 0, shown.stderr
         return subject, json.loads(shown.stdout)
 

@@ -3,40 +3,29 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
 import pytest
+
+from tests.conftest import fesexo_cli, write_protocol
 
 pytestmark = pytest.mark.slow
 
 
 def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) -> None:
     sessions, out = tmp_path / "sessions", tmp_path / "reports"
-    env = {**os.environ, "COLUMNS": "200"}
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fesexo",
-            "study",
-            "--subjects",
-            "3",
-            "--sessions",
-            str(sessions),
-            "--out",
-            str(out),
-            "--jobs",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=1200,
-        env=env,
-        check=False,
+    done = fesexo_cli(
+        "study",
+        "--subjects",
+        "3",
+        "--sessions",
+        str(sessions),
+        "--out",
+        str(out),
+        "--jobs",
+        "2",
+        timeout_s=1200,
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "study finished" in done.stdout and "repeated-measures ANOVA" in done.stdout
@@ -47,13 +36,7 @@ def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) ->
             assert sorted(h["calibration"]) == ["gravity", "recruitment", "torque_map"]
             statuses = [g.attrs["status"] for g in h["trials"].values()]
             assert statuses.count("complete") == 20
-    report = subprocess.run(
-        [sys.executable, "-m", "fesexo", "report", "--sessions", str(sessions), "--out", str(out), "--json"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    report = fesexo_cli("report", "--sessions", str(sessions), "--out", str(out), "--json", timeout_s=300)
     assert report.returncode == 0, report.stderr
     doc = json.loads(report.stdout)
     assert doc["n_subjects_in_group"] == 3
@@ -69,29 +52,12 @@ def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) ->
 
 
 def test_study_refuses_a_hardware_protocol(tmp_path: Path, default_text: str) -> None:
-    from tests.conftest import write_protocol
-
     text = default_text.replace('kind = "sim"', 'kind = "hardware"', 1).replace(
         'port = "auto"', 'port = "/dev/ttyUSB0"'
     )
     proto = write_protocol(tmp_path, text)
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fesexo",
-            "study",
-            "--subjects",
-            "1",
-            "--protocol",
-            str(proto),
-            "--sessions",
-            str(tmp_path / "s"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
+    done = fesexo_cli(
+        "study", "--subjects", "1", "--protocol", str(proto), "--sessions", str(tmp_path / "s"), timeout_s=120
     )
     assert done.returncode == 2 and "simulated rig" in done.stderr
     assert not (tmp_path / "s").exists()

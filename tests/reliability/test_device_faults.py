@@ -7,6 +7,7 @@ after the fault is cleared and the operator re-arms.
 
 from __future__ import annotations
 
+import functools
 import shutil
 import time
 import zlib
@@ -161,11 +162,12 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
     path = tmp_path / f"{subject}.h5"
     shutil.copy(calibrated[subject][1], path)
     rigs: list[SimulatedRig] = []
-    real_connected_rig, real_run_trial = cli_run.connected_rig, cli_run.run_trial
+    real_connected_rig, real_run_trial = connected_rig, run_trial  # what fesexo.cli.run calls
 
     @contextmanager
     def capturing_rig(*args: Any, **kwargs: Any) -> Iterator[Any]:
         with real_connected_rig(*args, **kwargs) as triple:
+            assert triple[0] is not None  # the simulated rig
             rigs.append(triple[0])
             yield triple
 
@@ -178,7 +180,7 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
                 inject(rigs[-1])
             live_view(k, data)
 
-        return real_run_trial(*args[:6], on_sample)
+        return real_run_trial(*args[:6], on_sample)  # type: ignore[call-arg]
 
     monkeypatch.setattr(cli_run, "connected_rig", capturing_rig)
     monkeypatch.setattr(cli_run, "run_trial", run_trial_with_fault)
@@ -209,17 +211,24 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
         assert f["trials/01"].attrs["status"] == "aborted"  # kept
 
 
+def _break_pd_after(
+    monkeypatch: pytest.MonkeyPatch, good_calls: int, broken: Callable[[Callable[[], float]], float]
+) -> None:
+    """The PD law misbehaves after ``good_calls`` calls: ``broken`` gets the real law to call or not."""
+    calls, original = [0], pd_module.PDController.__call__
+
+    def law(self: Any, *args: Any) -> float:
+        calls[0] += 1
+        real = functools.partial(original, self, *args)
+        return real() if calls[0] <= good_calls else broken(real)
+
+    monkeypatch.setattr(pd_module.PDController, "__call__", law)
+
+
 def test_a_controller_returning_nan_stops_the_rig(
     calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    calls = [0]
-    original = pd_module.PDController.__call__
-
-    def broken(self: Any, *args: Any) -> float:
-        calls[0] += 1
-        return float("nan") if calls[0] > 4321 else original(self, *args)
-
-    monkeypatch.setattr(pd_module.PDController, "__call__", broken)
+    _break_pd_after(monkeypatch, 4321, lambda _law: float("nan"))
     stop, cm, sim, sup, _ = _run_with_fault(
         protocol, calibrated[SUBJECTS[0]][1], SUBJECTS[0], "pd", lambda _rig: None, 10**9
     )
@@ -234,16 +243,11 @@ def test_a_controller_returning_nan_stops_the_rig(
 def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
     calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    calls = [0]
-    original = pd_module.PDController.__call__
+    def four_periods_late(law: Callable[[], float]) -> float:
+        time.sleep(0.004)  # four periods of computation in a 1 ms loop
+        return law()
 
-    def slow(self: Any, *args: Any) -> float:
-        calls[0] += 1
-        if calls[0] > 800:
-            time.sleep(0.004)  # four periods of computation in a 1 ms loop
-        return original(self, *args)
-
-    monkeypatch.setattr(pd_module.PDController, "__call__", slow)
+    _break_pd_after(monkeypatch, 800, four_periods_late)
     subject = SUBJECTS[1]
     model = load_subject_model(calibrated[subject][1], subject, protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
