@@ -4,7 +4,9 @@ The simulated rig in real-time mode (its devices run on the wall clock beside th
 MPC solving alongside in its worker process. A miss is a period that ended more than the
 protocol's threshold late; each is attributed to what that period did besides the torque
 command: an FES update, an MPC request/result, or nothing of fesexo's own (host scheduling).
-Target: p99 lateness ≤ 0.2 ms and no miss over 1 ms caused by fesexo itself.
+Target: p99 lateness ≤ 0.2 ms and no miss over 1 ms caused by fesexo itself. A first row runs
+a bare 1 kHz sleep loop of the same length in the same process: the host's own misses, which
+no code of fesexo's can remove (a shared VM without an RT kernel or an isolated core).
 
     python bench/realtime_loop.py
 """
@@ -12,6 +14,7 @@ Target: p99 lateness ≤ 0.2 ms and no miss over 1 ms caused by fesexo itself.
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,22 @@ from fesexo.errors import FesexoError
 from fesexo.protocol import CONDITIONS, load_protocol
 
 
+def bare_loop_lateness_s(samples: int, period_s: float, threshold_s: float) -> np.ndarray:
+    """Lateness of a loop that only sleeps to its next period (the host's scheduling noise)."""
+    late = np.zeros(samples)
+    next_tick = time.perf_counter()
+    for k in range(samples):
+        next_tick += period_s
+        lateness = time.perf_counter() - next_tick
+        if lateness < 0.0:
+            time.sleep(-lateness)
+            lateness = 0.0
+        elif lateness > threshold_s:
+            next_tick = time.perf_counter()  # as the control loop does after a miss
+        late[k] = lateness
+    return late
+
+
 def main() -> dict[str, object]:
     protocol = load_protocol()
     c = protocol.control
@@ -30,6 +49,15 @@ def main() -> dict[str, object]:
     fes_every = round(c.fes_update_period_s / c.loop_period_s)
     mpc_every = round(c.mpc.sample_time_s / c.loop_period_s)
     results: dict[str, dict[str, object]] = {}
+    host = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
+    results["host (bare loop)"] = {
+        "status": "complete",
+        "samples": int(host.size),
+        "lateness": percentiles_ms(host),
+        "misses": int((host > threshold_s).sum()),
+        "misses_by_cause": {"fes update": 0, "mpc request": 0, "other": int((host > threshold_s).sum())},
+        "worst_miss_ms": float(host.max() * 1e3),
+    }
     for condition in CONDITIONS:
         try:
             data = run_one_trial(protocol, condition, realtime=True)
