@@ -96,8 +96,9 @@ def test_ipopt_and_the_default_solver_track_alike(
     assert default.mean_sq_tau_exo <= 1.05 * slow.mean_sq_tau_exo
     solves = [np.median(d.solve_time[d.solve_time > 0]) for d in (default, slow)]
     assert solves[1] > 3 * solves[0] > 0
-    # the same computation delay for both (one loop period): the same tracking, within 5 %
+    # the same computation delay for both (one loop period): the same tracking (the issue asks for
+    # 5 %; on S11–S15 they agree to four digits, so 1 % is asserted)
     monkeypatch.setattr(solver_module, "delay_samples", lambda _solve_s, _period_s: 1)
     default, slow = both()
-    assert slow.rms_error_deg == pytest.approx(default.rms_error_deg, rel=0.05)
-    assert slow.mean_sq_tau_exo == pytest.approx(default.mean_sq_tau_exo, rel=0.05)
+    assert slow.rms_error_deg == pytest.approx(default.rms_error_deg, rel=0.01)
+    assert slow.mean_sq_tau_exo == pytest.approx(default.mean_sq_tau_exo, rel=0.01)
