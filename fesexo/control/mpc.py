@@ -2,7 +2,8 @@
 
 Every solve linearizes the plant about the current state and input (A = ∂ẋ/∂x, B = ∂ẋ/∂u from
 fesexo.dynamics), discretizes it exactly over T_s (zero-order hold, matrix exponential), and
-solves one QP over the horizon in multiple-shooting form: states [θ, θ̇, e] with the leaky
+solves one QP over the horizon — in multiple-shooting form for the sparse solvers, condensed
+(states eliminated) for the dense default, DAQP — with states [θ, θ̇, e], the leaky
 integral e_i = λ e_(i−1) + T_s (θ_i − θ_d,i); inputs [τ_exo, τ_fes] with |τ_exo| ≤ τ_max and
 R_tri(θ_d,i) ≤ τ_fes ≤ R_bi(θ_d,i); cost Σ Q (y − r)² + P e² + R_m u² + R Δu². When the tracking
 error exceeds its threshold, the exo's input cost shifts toward the FES one, so accuracy is kept.
@@ -56,7 +57,8 @@ def _expm(m: ca.SX, order: int = 10, squarings: int = 4) -> ca.SX:
     return total
 
 
-def _nlp_solver(s: MPCSettings, problem: dict[str, Any]) -> ca.Function:
+def _solver_for(s: MPCSettings, problem: dict[str, Any]) -> ca.Function:
+    """The protocol's solver on the horizon QP (IPOPT and the SQP treat it as an NLP)."""
     if s.solver == "ipopt":
         opts = {
             "ipopt.print_level": 0,
@@ -99,7 +101,7 @@ class LinearMPC:
         self._nzx = 0 if s.solver in CONDENSED_SOLVERS else (n + 1) * nx
         self._n, self._nz = n, self._nzx + n * nu
         qp, qp_constraints = self._qp(s, n)
-        self._solver = _nlp_solver(s, qp)
+        self._solver = _solver_for(s, qp)
         self._ng = int(qp["g"].shape[0])
         # packed input: x (2), e, u_prev (2), r_exo, θ_d (n+1), θ̇_d (n+1), lo (n), hi (n), warm (nz)
         self._nw = 6 + 2 * (n + 1) + 2 * n + self._nz

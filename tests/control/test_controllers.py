@@ -76,3 +76,18 @@ def test_mpc_fes_keeps_fes_within_the_torque_map_bounds(protocol: Protocol) -> N
     n = protocol.control.mpc.horizon
     res = mpc.solve(-0.7, 0.0, np.full(n + 1, 0.0), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9))
     assert -0.4 - 1e-6 <= res.tau_fes_nm <= 0.9 + 1e-6
+
+
+@pytest.mark.parametrize("norm", [0.05, 0.5, 2.0])
+def test_the_mpc_discretization_is_the_exact_matrix_exponential(norm: float) -> None:
+    import casadi as ca
+    from scipy.linalg import expm
+
+    from fesexo.control.mpc import _expm
+
+    m = np.random.default_rng(7).normal(size=(5, 5))
+    m[2:] = 0.0  # the augmented [A B c; 0 0 0] shape of a zero-order hold
+    m *= norm / np.linalg.norm(m, 2)
+    sym = ca.SX.sym("m", 5, 5)
+    ours = np.asarray(ca.Function("expm", [sym], [_expm(sym)])(m))
+    assert np.allclose(ours, expm(m), rtol=1e-12, atol=1e-13)

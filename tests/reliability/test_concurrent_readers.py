@@ -42,19 +42,28 @@ def _read_while(writer: subprocess.Popen[str], path: Path, subject: str, out: Pa
     return reads, seen
 
 
+def _read_while_writing(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], subject: str, folder: Path, *command: str
+) -> tuple[int, set[str], Path]:
+    """Run ``fesexo COMMAND --subject S --sessions FOLDER`` on a copy of the subject's calibrated
+    file and read it all the while; the writer must succeed too."""
+    path = folder / f"{subject}.h5"
+    shutil.copy(calibrated[subject][1], path)
+    writer = subprocess.Popen(
+        [sys.executable, "-m", "fesexo", *command, "--subject", subject, "--sessions", str(folder)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    reads, seen = _read_while(writer, path, subject, folder / "reports")
+    assert writer.returncode == 0, writer.stderr.read() if writer.stderr else ""
+    return reads, seen, path
+
+
 def test_readers_see_whole_files_while_trials_are_written(
     calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
 ) -> None:
-    subject = SUBJECTS[0]
-    path = tmp_path / f"{subject}.h5"
-    shutil.copy(calibrated[subject][1], path)
-    writer = subprocess.Popen(
-        [sys.executable, "-m", "fesexo", "run", "--subject", subject, "--sessions", str(tmp_path), "--yes",
-         "--trials", "4"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    reads, seen = _read_while(writer, path, subject, tmp_path / "reports")
-    assert writer.returncode == 0, writer.stderr.read() if writer.stderr else ""
+    reads, seen, path = _read_while_writing(
+        calibrated, SUBJECTS[0], tmp_path, "run", "--yes", "--trials", "4"
+    )
     trials = {name for name in seen if not name.startswith("calibration/")}
     assert reads > 5 and len(trials) >= 2  # the readers ran throughout and saw trials appear
     with h5py.File(path, "r") as f:
@@ -64,14 +73,7 @@ def test_readers_see_whole_files_while_trials_are_written(
 def test_readers_see_whole_files_while_a_calibration_step_is_written(
     calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
 ) -> None:
-    subject = SUBJECTS[1]
-    path = tmp_path / f"{subject}.h5"
-    shutil.copy(calibrated[subject][1], path)
-    writer = subprocess.Popen(
-        [sys.executable, "-m", "fesexo", "calibrate", "--subject", subject, "--sessions", str(tmp_path),
-         "--yes", "--step", "recruitment", "--redo"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    reads, seen = _read_while(writer, path, subject, tmp_path / "reports")
-    assert writer.returncode == 0, writer.stderr.read() if writer.stderr else ""
+    reads, seen, _ = _read_while_writing(
+        calibrated, SUBJECTS[1], tmp_path, "calibrate", "--yes", "--step", "recruitment", "--redo"
+    )
     assert reads > 3 and "calibration/recruitment" in seen
