@@ -257,8 +257,9 @@ class Supervisor:
         except DeviceError as exc:
             raise self.trip("stimulator", str(exc)) from exc
 
-    def begin_trial(self) -> None:
-        """The deadline-miss budget is per trial: start counting afresh."""
+    def reset_deadline_budget(self) -> None:
+        """Start counting deadline misses afresh: the budget covers one trial, or the moves and
+        holds between two trials, never both (a noisy stretch must not carry into the next)."""
         self.deadline_misses = 0
 
     def deadline_missed(self, late_s: float) -> None:

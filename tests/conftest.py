@@ -60,6 +60,6 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict
         assert shown.returncode == 0, shown.stderr
         return subject, json.loads(shown.stdout)
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with ThreadPoolExecutor(max_workers=len(SUBJECTS)) as pool:  # all at once: no core idles at the end
         results = dict(pool.map(run, SUBJECTS))
     return {s: (results[s], sessions / f"{s}.h5") for s in SUBJECTS}

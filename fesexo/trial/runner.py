@@ -259,17 +259,20 @@ def run_trial(
     gc_was_enabled = gc.isenabled()
     gc.collect()
     gc.disable()
+    trial_started = False
     try:
         if isinstance(solver, ProcessSolver):
             theta_start = float(ref["theta_d"][0])
+            supervisor.reset_deadline_budget()  # holding while the worker starts: a stretch of its own
             wait_ready(
                 solver,
                 lambda: loop.run(0.05, lambda _t, st: pd(st.theta_rad, st.theta_dot_rad_s, theta_start)),
             )
-        supervisor.begin_trial()
+        supervisor.reset_deadline_budget()
+        trial_started = True
         loop.run(n * dt, torque, pulses, into=recording, after=submit if solver is not None else None)
     except BaseException as exc:
-        done = loop.samples_done
+        done = loop.samples_done if trial_started else 0  # a stop while holding has no trial samples
         data = _fill(data, recording).head(done)
         data.status, data.detail, data.wall_s = "aborted", str(exc), time.perf_counter() - start
         data.deadline_misses = supervisor.deadline_misses
@@ -284,6 +287,7 @@ def run_trial(
     data = _fill(data, recording)
     data.wall_s = time.perf_counter() - start
     data.deadline_misses = supervisor.deadline_misses
+    supervisor.reset_deadline_budget()  # the moves to the next trial count their own
     return data
 
 

@@ -24,7 +24,7 @@ def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) ->
         "--out",
         str(out),
         "--jobs",
-        "2",
+        "3",  # one process per subject: no core idles while the last subject runs alone
         timeout_s=1200,
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +51,12 @@ def run_conditions(
 def trials(
     protocol: Protocol, calibrated: dict[str, tuple[dict[str, Any], Path]]
 ) -> dict[str, dict[str, TrialData]]:
-    return {s: run_conditions(protocol, s, calibrated[s][1], CONDITIONS) for s in SUBJECTS}
+    # subjects in parallel processes (each trial is one core's work; the machine has two)
+    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {
+            s: pool.submit(run_conditions, protocol, s, calibrated[s][1], CONDITIONS) for s in SUBJECTS
+        }
+        return {s: f.result() for s, f in futures.items()}
 
 
 @pytest.mark.parametrize("subject", SUBJECTS)
@@ -102,3 +109,29 @@ def test_ipopt_and_the_default_solver_track_alike(
     default, slow = both()
     assert slow.rms_error_deg == pytest.approx(default.rms_error_deg, rel=0.01)
     assert slow.mean_sq_tau_exo == pytest.approx(default.mean_sq_tau_exo, rel=0.01)
+
+
+def test_the_deadline_budget_is_per_trial_and_misses_before_it_do_not_count(
+    protocol: Protocol, calibrated: dict[str, tuple[dict[str, Any], Path]]
+) -> None:
+    subject = SUBJECTS[2]
+    model = load_subject_model(calibrated[subject][1], subject, protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    budget = protocol.safety.deadline_miss_budget
+    with SimulatedRig(protocol, subject) as rig:
+        devices = open_devices(protocol, rig)
+        sup = supervise(protocol, devices)
+        sup.arm(protocol.stimulation.frequency_hz)
+        cal = CalibrationRig(protocol, sup, paced=False)
+        cal.move(model.theta_rest_rad, 1.0)
+        sup.deadline_misses = budget  # a noisy stretch before the trial used the whole budget
+
+        def five_late_periods(k: int, _data: TrialData) -> None:
+            if k in (3000, 4000, 5000, 6000, 7000):
+                sup.deadline_missed(0.002)  # as the paced loop reports a late period
+
+        data = run_trial(protocol, sup, cal.loop, "pd", model, trajectory, five_late_periods)
+        assert data.status == "complete" and data.deadline_misses == 5
+        assert sup.deadline_misses == 0  # and the trial's misses do not carry into the next move
+        sup.release()
+        devices.close()
