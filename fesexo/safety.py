@@ -79,6 +79,7 @@ class Supervisor:
         self.deadline_misses = 0
         self._pw_last = dict.fromkeys(channels, 0.0)
         self._last_state: JointState | None = None
+        self._last_state_s = 0.0  # rig clock at that reading
         self._same_count = 0
         self._last_command_nm = 0.0
 
@@ -129,7 +130,7 @@ class Supervisor:
                 f"refusing to enable at {math.degrees(state.theta_rad):.1f}°, outside the joint limits",
             )
         self.armed, self.tripped = True, False
-        self._last_state, self._same_count = state, 0
+        self._last_state, self._last_state_s, self._same_count = state, self.clock(), 0
         self.deadline_misses = 0
         self.record("armed", f"at {math.degrees(state.theta_rad):.1f}°")
         return state
@@ -189,12 +190,15 @@ class Supervisor:
             raise self.trip("joint-limit", f"elbow at {math.degrees(state.theta_rad):.1f}°")
         if abs(state.theta_dot_rad_s) > s.velocity_max_rad_s:
             raise self.trip("velocity-limit", f"elbow moving at {math.degrees(state.theta_dot_rad_s):.0f}°/s")
-        last = self._last_state
+        last, now = self._last_state, self.clock()
         if last is not None:
-            if abs(state.theta_rad - last.theta_rad) > 3.0 * s.velocity_max_rad_s * self.period_s:
+            # the joint moves with the rig's clock: a late period on the wall clock allows more motion
+            elapsed_s = max(self.period_s, now - self._last_state_s)
+            if abs(state.theta_rad - last.theta_rad) > 3.0 * s.velocity_max_rad_s * elapsed_s:
                 raise self.trip(
                     "encoder-jump",
-                    f"angle jumped {math.degrees(state.theta_rad - last.theta_rad):.1f}° in one period",
+                    f"angle jumped {math.degrees(state.theta_rad - last.theta_rad):.1f}° "
+                    f"in {elapsed_s * 1e3:.1f} ms",
                 )
             # A joint at rest can repeat its reading exactly; a frozen one repeats it while it reports
             # motion or while the commanded torque moves away from the torque it reports.
@@ -210,7 +214,7 @@ class Supervisor:
             )
             if self._same_count > s.encoder_stale_periods and inconsistent:
                 raise self.trip("stale-encoder", f"joint state frozen for {self._same_count} periods")
-        self._last_state = state
+        self._last_state, self._last_state_s = state, now
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> dict[str, float]:
         """Send per-muscle pulse widths within the limits (slew-limited); returns what was sent."""

@@ -190,6 +190,25 @@ def test_impossible_encoder_jump_trips(bench: Bench) -> None:
     _assert_safe(bench, "encoder-jump")
 
 
+def test_the_encoder_jump_bound_follows_the_rig_clock(bench: Bench) -> None:
+    """A move of 0.9° is impossible in one 1 ms period (bound 0.54° at 180°/s × 3) but plausible
+    over a period that ran 10 ms late on a wall clock: only the first may trip."""
+    _hold(bench, 50)
+    sup, sim_clock, late_s = bench.supervisor, bench.supervisor.clock, [0.0]
+    sup.clock = lambda: sim_clock() + late_s[0]
+    late_s[0] = 0.010  # the next reading comes 10 ms late …
+    bench.rig.motor.faults.jump_rad = 0.0157  # … 0.9° away (the sensor moves it back next time)
+    _hold(bench, 1)
+    late_s[0] = 0.020  # and the one after it 10 ms late again
+    _hold(bench, 1)
+    assert not sup.tripped
+    _hold(bench, 20)  # on time again
+    bench.rig.motor.faults.jump_rad = 0.0157
+    with pytest.raises(SafetyStop, match=r"encoder-jump.*in 1\.0 ms"):
+        _hold(bench, 1)
+    _assert_safe(bench, "encoder-jump")
+
+
 def test_motor_zeroes_its_torque_when_commands_stop(bench: Bench) -> None:
     bench.devices.exo.command_torque(2.0)
     assert bench.rig.motor.motor_torque_nm() == pytest.approx(2.0, abs=0.01)
