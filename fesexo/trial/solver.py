@@ -94,6 +94,11 @@ def _serve(conn: Connection, plant: PlantParams, settings: MPCSettings, with_fes
         conn.send_bytes(np.array([r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success]).tobytes())
 
 
+def _worker_gone(what: str) -> DeviceError:
+    """The one error for a worker that crashed, was killed or ran out of memory."""
+    return DeviceError(f"the MPC worker process {what}", hint="rerun the trial; see --debug")
+
+
 class ProcessSolver:
     """The MPC in a worker process: submit never blocks, poll returns the result when it is there."""
 
@@ -112,7 +117,7 @@ class ProcessSolver:
         try:
             return self._conn.recv_bytes()
         except (EOFError, OSError) as exc:  # the worker is gone (crashed, killed, out of memory)
-            raise DeviceError(f"the MPC worker process {what}", hint="rerun the trial; see --debug") from exc
+            raise _worker_gone(what) from exc
 
     def ready(self) -> bool:
         """True once the worker has built its solver (call until it is, holding the arm meanwhile)."""
@@ -121,7 +126,7 @@ class ProcessSolver:
                 raise DeviceError("the MPC worker process did not start", hint="rerun with --debug")
             return True
         if not self._proc.is_alive():
-            raise DeviceError("the MPC worker process died while starting", hint="rerun with --debug")
+            raise _worker_gone("died while starting")
         return False
 
     def busy(self) -> bool:
@@ -131,7 +136,7 @@ class ProcessSolver:
         try:
             self._conn.send_bytes(_pack(request))
         except OSError as exc:  # BrokenPipeError: the worker is gone
-            raise DeviceError("the MPC worker process died", hint="rerun the trial; see --debug") from exc
+            raise _worker_gone("died") from exc
         self._busy = True
         self._sent_at = time.perf_counter()
 
@@ -140,7 +145,7 @@ class ProcessSolver:
             return None
         if not self._conn.poll():
             if not self._proc.is_alive():
-                raise DeviceError("the MPC worker process died", hint="rerun the trial; see --debug")
+                raise _worker_gone("died")
             return None
         tau_exo, tau_fes, _solve_s, success = np.frombuffer(self._receive("died"), dtype=float)
         self._busy = False
