@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from fesexo.errors import ConfigError
 from fesexo.hardware.exo_can import ExoDrive
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.sim.wire import SimulatedCanBus
 from fesexo.hardware.stimulator import UECU, RehaStim2, Stimulator
 from fesexo.protocol import Protocol
 
@@ -48,10 +49,13 @@ def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices
             # that never comes is still caught, after LOCKSTEP_TIMEOUT_S of wall time.
             reply_timeout_s = max(reply_timeout_s, LOCKSTEP_TIMEOUT_S)
             ack_timeout_s = max(ack_timeout_s, LOCKSTEP_TIMEOUT_S)
-            # ... and a device answers in no simulated time: waiting for each update's ack makes the
-            # update take effect before the next step, so lockstep runs stay deterministic
+            # ... and a device answers in no simulated time: waiting for the ack of each update that
+            # changes the output makes it take effect before the next step (lockstep stays deterministic)
             wait_for_updates = True
-    exo = ExoDrive(exo_rig, reply_timeout_s)
+    # the simulated rig's wire is python-can's virtual bus with a cheaper frame copy (sim/wire.py)
+    exo = ExoDrive(
+        exo_rig, reply_timeout_s, bus=SimulatedCanBus(sim.can_channel) if sim is not None else None
+    )
     stim: Stimulator
     if rig.stimulator.kind == "uecu":
         stim = UECU(

@@ -9,7 +9,7 @@ the drive firmware does (all-zero command -> 7F FF 7F F0 00 00 07 FF).
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from fesexo.devices import MOTOR_MODELS, MotorModel
 from fesexo.errors import ProtocolError
@@ -40,9 +40,11 @@ class MotorFault(enum.IntEnum):
     ROTOR_LOCK = 7
 
 
-@dataclass(frozen=True)
-class MotorCommand:
-    """An MIT-mode set-point: τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, in SI units."""
+class MotorCommand(NamedTuple):
+    """An MIT-mode set-point: τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, in SI units.
+
+    Immutable; a named tuple rather than a frozen dataclass because one is built per frame at 1 kHz
+    on both ends of the wire (a tenth of the construction cost)."""
 
     position_rad: float = 0.0
     velocity_rad_s: float = 0.0
@@ -51,9 +53,8 @@ class MotorCommand:
     torque_nm: float = 0.0
 
 
-@dataclass(frozen=True)
-class MotorReply:
-    """A drive's state report."""
+class MotorReply(NamedTuple):
+    """A drive's state report (immutable, like MotorCommand)."""
 
     motor_id: int
     position_rad: float
@@ -72,29 +73,77 @@ def model(name: str) -> MotorModel:
 
 def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
     """Map x (clamped to [lo, hi]) onto an unsigned code of ``bits`` bits, truncating."""
-    if x != x:  # NaN never reaches the wire
-        raise ProtocolError("cannot encode NaN")
-    x = min(max(x, lo), hi)
-    # the tiny offset keeps decode -> encode exact despite floating-point rounding
-    code = int((x - lo) * ((1 << bits) - 1) / (hi - lo) + 1e-6)
-    return min(code, (1 << bits) - 1)
+    return _Field(lo, hi, bits).encode(x)
 
 
 def uint_to_float(code: int, lo: float, hi: float, bits: int) -> float:
-    return code * (hi - lo) / ((1 << bits) - 1) + lo
+    return _Field(lo, hi, bits).decode(code)
+
+
+class _Field:
+    """One linearly mapped field of a frame: its range and width, with the arithmetic kept exact."""
+
+    __slots__ = ("hi", "lo", "span", "top")
+
+    def __init__(self, lo: float, hi: float, bits: int) -> None:
+        self.lo, self.hi, self.span, self.top = lo, hi, hi - lo, (1 << bits) - 1
+
+    def encode(self, x: float) -> int:
+        if x != x:  # NaN never reaches the wire
+            raise ProtocolError("cannot encode NaN")
+        lo, hi = self.lo, self.hi
+        x = lo if x < lo else hi if x > hi else x
+        # the tiny offset keeps decode -> encode exact despite floating-point rounding
+        code = int((x - lo) * self.top / self.span + 1e-6)
+        return code if code < self.top else self.top
+
+    def decode(self, code: int) -> float:
+        return code * self.span / self.top + self.lo
+
+
+class _Fields(NamedTuple):
+    position: _Field
+    velocity: _Field
+    kp: _Field
+    kd: _Field
+    torque: _Field
+
+
+_FIELDS: dict[int, tuple[MotorModel, _Fields]] = {}
+
+
+def _fields(m: MotorModel) -> _Fields:
+    """The five fields' mappings of a model, built once per model object (a frame is coded every
+    period; hashing the model's dataclass fields each time would cost more than the coding)."""
+    known = _FIELDS.get(id(m))
+    if known is not None and known[0] is m:
+        return known[1]
+    fields = _Fields(
+        _Field(-m.position_max_rad, m.position_max_rad, 16),
+        _Field(-m.velocity_max_rad_s, m.velocity_max_rad_s, 12),
+        _Field(0.0, m.kp_max, 12),
+        _Field(0.0, m.kd_max, 12),
+        _Field(-m.torque_max_nm, m.torque_max_nm, 12),
+    )
+    _FIELDS[id(m)] = (m, fields)  # the model is kept alive, so its id is never reused for another
+    return fields
+
+
+_SPECIAL_FRAMES = {special.value: special for special in Special}
 
 
 def encode_command(cmd: MotorCommand, m: MotorModel) -> bytes:
     """The 8 data bytes of a command frame."""
-    p = float_to_uint(cmd.position_rad, -m.position_max_rad, m.position_max_rad, 16)
-    v = float_to_uint(cmd.velocity_rad_s, -m.velocity_max_rad_s, m.velocity_max_rad_s, 12)
-    kp = float_to_uint(cmd.kp, 0.0, m.kp_max, 12)
-    kd = float_to_uint(cmd.kd, 0.0, m.kd_max, 12)
-    t = float_to_uint(cmd.torque_nm, -m.torque_max_nm, m.torque_max_nm, 12)
-    return bytes([
+    f = _fields(m)
+    p = f.position.encode(cmd.position_rad)
+    v = f.velocity.encode(cmd.velocity_rad_s)
+    kp = f.kp.encode(cmd.kp)
+    kd = f.kd.encode(cmd.kd)
+    t = f.torque.encode(cmd.torque_nm)
+    return bytes((
         p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF,
         kd >> 4, ((kd & 0xF) << 4) | (t >> 8), t & 0xFF,
-    ])  # fmt: skip
+    ))  # fmt: skip
 
 
 def decode_command(data: bytes, m: MotorModel) -> MotorCommand | Special:
@@ -102,20 +151,16 @@ def decode_command(data: bytes, m: MotorModel) -> MotorCommand | Special:
     if len(data) != 8:
         raise ProtocolError(f"MIT command frame must have 8 data bytes, got {len(data)}")
     raw = bytes(data)
-    for special in Special:
-        if raw == special.value:
-            return special
-    p = (raw[0] << 8) | raw[1]
-    v = (raw[2] << 4) | (raw[3] >> 4)
-    kp = ((raw[3] & 0xF) << 8) | raw[4]
-    kd = (raw[5] << 4) | (raw[6] >> 4)
-    t = ((raw[6] & 0xF) << 8) | raw[7]
+    special = _SPECIAL_FRAMES.get(raw)
+    if special is not None:
+        return special
+    f = _fields(m)
     return MotorCommand(
-        position_rad=uint_to_float(p, -m.position_max_rad, m.position_max_rad, 16),
-        velocity_rad_s=uint_to_float(v, -m.velocity_max_rad_s, m.velocity_max_rad_s, 12),
-        kp=uint_to_float(kp, 0.0, m.kp_max, 12),
-        kd=uint_to_float(kd, 0.0, m.kd_max, 12),
-        torque_nm=uint_to_float(t, -m.torque_max_nm, m.torque_max_nm, 12),
+        f.position.decode((raw[0] << 8) | raw[1]),
+        f.velocity.decode((raw[2] << 4) | (raw[3] >> 4)),
+        f.kp.decode(((raw[3] & 0xF) << 8) | raw[4]),
+        f.kd.decode((raw[5] << 4) | (raw[6] >> 4)),
+        f.torque.decode(((raw[6] & 0xF) << 8) | raw[7]),
     )
 
 
@@ -123,35 +168,36 @@ def encode_reply(reply: MotorReply, m: MotorModel) -> bytes:
     """The 8 data bytes of a drive's reply."""
     if not 0 <= reply.motor_id <= 0xFF:
         raise ProtocolError(f"motor id {reply.motor_id} does not fit the reply's id byte")
-    p = float_to_uint(reply.position_rad, -m.position_max_rad, m.position_max_rad, 16)
-    v = float_to_uint(reply.velocity_rad_s, -m.velocity_max_rad_s, m.velocity_max_rad_s, 12)
-    t = float_to_uint(reply.torque_nm, -m.torque_max_nm, m.torque_max_nm, 12)
+    f = _fields(m)
+    p = f.position.encode(reply.position_rad)
+    v = f.velocity.encode(reply.velocity_rad_s)
+    t = f.torque.encode(reply.torque_nm)
     temperature = min(max(int(reply.temperature_c), 0), 0xFF)
-    return bytes([
+    return bytes((
         reply.motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF,
         temperature, int(reply.fault),
-    ])  # fmt: skip
+    ))  # fmt: skip
+
+
+_FAULTS = {int(fault): fault for fault in MotorFault}
 
 
 def decode_reply(data: bytes, m: MotorModel) -> MotorReply:
     """A drive's reply; 6 bytes at least (temperature and error byte optional)."""
-    if not 6 <= len(data) <= 8:
-        raise ProtocolError(f"MIT reply must have 6 to 8 data bytes, got {len(data)}")
+    n = len(data)
+    if not 6 <= n <= 8:
+        raise ProtocolError(f"MIT reply must have 6 to 8 data bytes, got {n}")
     raw = bytes(data)
-    p = (raw[1] << 8) | raw[2]
-    v = (raw[3] << 4) | (raw[4] >> 4)
-    t = ((raw[4] & 0xF) << 8) | raw[5]
-    temperature = raw[6] if len(raw) > 6 else 0
-    code = raw[7] if len(raw) > 7 else 0
-    try:
-        fault = MotorFault(code)
-    except ValueError:
-        raise ProtocolError(f"MIT reply has unknown error code {code}") from None
+    code = raw[7] if n > 7 else 0
+    fault = _FAULTS.get(code)
+    if fault is None:
+        raise ProtocolError(f"MIT reply has unknown error code {code}")
+    f = _fields(m)
     return MotorReply(
-        motor_id=raw[0],
-        position_rad=uint_to_float(p, -m.position_max_rad, m.position_max_rad, 16),
-        velocity_rad_s=uint_to_float(v, -m.velocity_max_rad_s, m.velocity_max_rad_s, 12),
-        torque_nm=uint_to_float(t, -m.torque_max_nm, m.torque_max_nm, 12),
-        temperature_c=temperature,
-        fault=fault,
+        raw[0],
+        f.position.decode((raw[1] << 8) | raw[2]),
+        f.velocity.decode((raw[3] << 4) | (raw[4] >> 4)),
+        f.torque.decode(((raw[4] & 0xF) << 8) | raw[5]),
+        raw[6] if n > 6 else 0,
+        fault,
     )

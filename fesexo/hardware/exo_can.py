@@ -8,7 +8,7 @@ caller always gets a fresh joint state or a DeviceError.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import can
 
@@ -18,9 +18,8 @@ from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply
 from fesexo.protocol import ExoRig
 
 
-@dataclass(frozen=True)
-class JointState:
-    """The joint as the drive reports it (SI units)."""
+class JointState(NamedTuple):
+    """The joint as the drive reports it (SI units); immutable, one per 1 kHz period."""
 
     theta_rad: float
     theta_dot_rad_s: float

@@ -3,7 +3,10 @@
 RehaStim2: init handshake, channel-list mode at the protocol's frequency, per-channel pulse
 width and current, keep-alive well inside the device's 1200 ms watchdog, acknowledgement
 timeout, stop. UECU: channel setup, a schedule at the stimulation frequency with one event per
-channel, change-event for pulse widths, sync to start, halt to stop. Pulse widths arrive in
+channel, change-event for pulse widths, sync to start, halt to stop. With ``wait_for_updates``
+(the lockstep rig) an update that changes the output waits for its acknowledgement, so it takes
+effect before the rig's next step; a repeat of the last update is checked later, like every
+update on the wall clock. Pulse widths arrive in
 seconds and currents in amperes; drivers convert to each device's integer µs and mA steps.
 """
 
@@ -181,8 +184,10 @@ class RehaStim2:
             ),
         )
         self._reader = sm.FrameReader()
+        self._frames: deque[bytes] = deque()  # complete frames read but not yet handled
         self._packet = 0
         self._last_sent = 0.0
+        self._last_update: sm.StartChannelListMode | None = None
         self.channels: dict[str, int] = {}
         self.current_a: dict[str, float] = {}
         self.running = False
@@ -198,11 +203,13 @@ class RehaStim2:
         self._last_sent = self.clock()
 
     def _receive(self, timeout_s: float) -> sm.Message | None:
+        """The next message from the device, waiting up to timeout_s; frames that arrived together
+        are kept and returned one by one (an ack read with an error report must not hide it)."""
         deadline = time.monotonic() + timeout_s
         while True:
-            for frame in self._reader.feed(self.link.read(max(deadline - time.monotonic(), 0.0))):
+            while self._frames:
                 try:
-                    _, msg = sm.decode(frame)
+                    _, msg = sm.decode(self._frames.popleft())
                 except ProtocolError:
                     continue  # a corrupted frame counts as no frame: the ack timeout decides
                 if isinstance(msg, sm.StimulationError):
@@ -212,7 +219,8 @@ class RehaStim2:
                         hint="check the electrodes and the emergency switch, then re-arm",
                     )
                 return msg
-            if time.monotonic() >= deadline:
+            self._frames.extend(self._reader.feed(self.link.read(max(deadline - time.monotonic(), 0.0))))
+            if not self._frames and time.monotonic() >= deadline:
                 return None
 
     @staticmethod
@@ -243,6 +251,7 @@ class RehaStim2:
     def configure(self, channels: dict[str, int], current_a: dict[str, float], frequency_hz: float) -> None:
         self.channels = dict(channels)
         self.current_a = dict(current_a)
+        self._last_update = None
         mask = 0
         for ch in channels.values():
             mask |= 1 << (ch - 1)
@@ -263,9 +272,12 @@ class RehaStim2:
         for muscle, _ch in sorted(self.channels.items(), key=lambda kv: kv[1]):
             pw = self._pw_us(pw_s.get(muscle, 0.0))
             pulses.append(sm.ChannelPulse(0, pw, self._current_ma(muscle) if pw else 0))
+        update = sm.StartChannelListMode(tuple(pulses))
+        changes_output = not self.running or update != self._last_update
         self._owed.settle(block=False)  # the previous update's ack, if it has come (late ones raise)
-        self._send(sm.StartChannelListMode(tuple(pulses)))
-        if self.wait_for_updates:
+        self._send(update)
+        self._last_update = update
+        if self.wait_for_updates and changes_output:
             self._await_ack(sm.Command.START_CHANNEL_LIST_MODE_ACK)
         else:
             ack = sm.Command.START_CHANNEL_LIST_MODE_ACK
@@ -282,8 +294,8 @@ class RehaStim2:
             self._send(sm.Watchdog())
         if self._owed:
             self._owed.settle(block=False)
-        else:
-            self._receive(0.0)
+        if not self._owed:
+            self._receive(0.0)  # an unsolicited error report raises here
 
     def stop(self) -> None:
         self.running = False
@@ -329,6 +341,7 @@ class UECU:
         )
         self._buf = bytearray()
         self._last_sent = 0.0
+        self._last_update: list[uecu.ChangeEventParams] = []
         self.channels: dict[str, int] = {}
         self.current_a: dict[str, float] = {}
         self.events: dict[str, int] = {}
@@ -390,6 +403,7 @@ class UECU:
 
     def configure(self, channels: dict[str, int], current_a: dict[str, float], frequency_hz: float) -> None:
         self.channels, self.current_a = dict(channels), dict(current_a)
+        self._last_update = []
         pw_limit = round(self.device.pulse_width_max_s * 1e6)
         for muscle, ch in channels.items():
             self._request(
@@ -406,11 +420,15 @@ class UECU:
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> None:
         self._owed.settle(block=False)  # replies to the previous update, if they have come (late ones raise)
-        for muscle, event in self.events.items():
-            self._post(
-                uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
-            )
-        if self.wait_for_updates:
+        changes = [
+            uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
+            for muscle, event in self.events.items()
+        ]
+        changes_output = not self.running or changes != self._last_update
+        for change in changes:
+            self._post(change)
+        self._last_update = changes
+        if self.wait_for_updates and changes_output:
             self._owed.settle(block=True)
         self.running = True
 

@@ -127,17 +127,30 @@ UNITS = {
 
 
 class _Lookup:
-    """R(θ) of both muscles on a fine angle grid, so the 1 kHz loop never calls the GP."""
+    """R(θ) of both muscles on a fine angle grid, so the 1 kHz loop never calls the GP.
+
+    Linear interpolation as np.interp does it (clamped at the ends), on floats: a scalar np.interp
+    call costs ten times the arithmetic, twice every period."""
+
+    POINTS = 600
 
     def __init__(self, maps: dict[str, TorqueMap], lo_rad: float, hi_rad: float) -> None:
-        self.grid = np.linspace(lo_rad, hi_rad, 600)
+        self.grid = np.linspace(lo_rad, hi_rad, self.POINTS)
         self.bi = np.asarray(maps["biceps"].predict(self.grid))
         self.tri = np.asarray(maps["triceps"].predict(self.grid))
+        self._lo_rad, self._step_rad = lo_rad, (hi_rad - lo_rad) / (self.POINTS - 1)
+        self._x, self._bi, self._tri = self.grid.tolist(), self.bi.tolist(), self.tri.tolist()
 
     def __call__(self, theta_rad: float) -> tuple[float, float]:
-        return float(np.interp(theta_rad, self.grid, self.bi)), float(
-            np.interp(theta_rad, self.grid, self.tri)
-        )
+        position = (theta_rad - self._lo_rad) / self._step_rad
+        if not position > 0.0:  # below the grid (or NaN, which the supervisor stops before it gets here)
+            return (self._bi[0], self._tri[0]) if position <= 0.0 else (math.nan, math.nan)
+        j = int(position)
+        if j >= self.POINTS - 1:
+            return self._bi[-1], self._tri[-1]
+        x, bi, tri = self._x, self._bi, self._tri
+        w = (theta_rad - x[j]) / (x[j + 1] - x[j])
+        return bi[j] + w * (bi[j + 1] - bi[j]), tri[j] + w * (tri[j + 1] - tri[j])
 
 
 def run_trial(

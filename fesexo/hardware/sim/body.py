@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import expm
@@ -21,8 +21,7 @@ from fesexo.hardware.sim.subject import MuscleTruth, VirtualSubject, subject_see
 _NOISE_BLOCK = 4096
 
 
-@dataclass(frozen=True)
-class SensorReading:
+class SensorReading(NamedTuple):
     """What the exoskeleton's sensors report: quantized angle, noisy velocity and torque."""
 
     theta_rad: float

@@ -3,8 +3,8 @@
 It answers every frame like the real drive: motor mode on/off, set zero, MIT set-points with
 the impedance law τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, replies with position, velocity,
 torque, temperature and error code, and zeroes its torque by itself when commands stop for
-100 ms. The node answers inside the sender's ``send`` call (its inbox on the virtual channel is
-synchronous), so no thread hand-off sits between command and reply. In lockstep each set-point
+100 ms. The node answers inside the sender's ``send`` call (fesexo.hardware.sim.wire), so no
+thread hand-off sits between command and reply. In lockstep each set-point
 advances the body by one control period; in real time each frame first advances the body to the
 rig's wall clock (``catch_up``), so the physics runs in the periods it really spans, on the
 host's thread, with no GIL contention from a stepping thread.
@@ -13,7 +13,6 @@ host's thread, with no GIL contention from a stepping thread.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -24,9 +23,11 @@ from fesexo.hardware import cubemars
 from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply, Special
 from fesexo.hardware.sim.body import Body, SensorReading
 from fesexo.hardware.sim.stimulator import StimulationOutputs
+from fesexo.hardware.sim.wire import SimulatedCanBus
 
 COMMAND_TIMEOUT_S = 0.1
 HOST_ID = 0
+SERVE_PERIOD_S = 0.01  # lockstep: how often the stimulator's input is served between the host's waits
 MAX_CATCH_UP_STEPS = 200  # a host stalled longer than this many periods: the gap is skipped, not replayed
 
 
@@ -64,17 +65,16 @@ class SimulatedMotorNode:
         self.clock = clock
         self.lockstep = clock is None
         self.faults = MotorFaults()
+        # lockstep: another device's input to serve every SERVE_PERIOD_S of simulated time
+        self.serve_first: Callable[[], object] | None = None
+        self._next_serve_s = 0.0
         self.enabled = False
         self.zero_offset_rad = 0.0
         self.setpoint = MotorCommand()
         self.last_command_s = 0.0
         self.frames_rejected = 0
         self._frozen: SensorReading | None = None
-        self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        inbox = _SynchronousInbox(self._on_frame)
-        bus = self._bus
-        bus.channel[bus.channel.index(bus.queue)] = inbox  # type: ignore[attr-defined]
-        bus.queue = inbox  # type: ignore[attr-defined]
+        self._bus = SimulatedCanBus(channel, handler=self._on_frame)
 
     def stop(self) -> None:
         self._bus.shutdown()
@@ -131,24 +131,12 @@ class SimulatedMotorNode:
             self.faults.error_code,
         )
         msg = can.Message(
-            arbitration_id=HOST_ID,
-            data=cubemars.encode_reply(reply, self.model),
-            is_extended_id=False,
-            timestamp=time.time(),
-            channel=self.channel,
-            is_rx=True,
+            arbitration_id=HOST_ID, data=cubemars.encode_reply(reply, self.model), is_extended_id=False
         )
         if self.faults.delay_s > 0.0:
-            threading.Timer(self.faults.delay_s, self._deliver, (msg,)).start()
+            threading.Timer(self.faults.delay_s, self._bus.send, (msg,)).start()
         else:
-            self._deliver(msg)
-
-    def _deliver(self, msg: can.Message) -> None:
-        """To every other node on the virtual channel, as VirtualBus.send does, minus its deepcopy."""
-        bus = self._bus
-        for inbox in bus.channel:  # type: ignore[attr-defined]
-            if inbox is not bus.queue:  # type: ignore[attr-defined]
-                inbox.put(msg)
+            self._bus.send(msg)
 
     def _on_frame(self, msg: can.Message) -> None:
         if msg.arbitration_id != self.motor_id:
@@ -173,15 +161,8 @@ class SimulatedMotorNode:
                 self.setpoint = frame
                 self.last_command_s = self.body.time_s
                 if self.lockstep:
+                    if self.serve_first is not None and self.body.time_s >= self._next_serve_s:
+                        self._next_serve_s = self.body.time_s + SERVE_PERIOD_S
+                        self.serve_first()
                     self.advance()
             self._reply()
-
-
-class _SynchronousInbox:
-    """Stands in for the node's receive queue on the virtual channel: handles frames as they are put."""
-
-    def __init__(self, handler: Callable[[can.Message], None]) -> None:
-        self._handler = handler
-
-    def put(self, msg: can.Message, block: bool = True, timeout: float | None = None) -> None:
-        self._handler(msg)

@@ -79,6 +79,8 @@ class SimulatedRig:
             self.stimulator = SimulatedRehaStim2(
                 self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
             )
+        if clock == "lockstep":
+            self.motor.serve_first = self.stimulator.serve_arrived
         self._stop = threading.Event()
         self._keeper: threading.Thread | None = None
         self._switch_interval_s = sys.getswitchinterval()

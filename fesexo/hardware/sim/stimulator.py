@@ -10,8 +10,11 @@ changes beyond the channel limits, and halts on command.
 
 from __future__ import annotations
 
+import array
+import fcntl
 import os
 import select
+import termios
 import threading
 import time
 import tty
@@ -93,6 +96,8 @@ class PtyDevice:
         self.lock = lock
         self.faults = StimulatorFaults()
         self.master_fd, self.port = open_pty()
+        os.set_blocking(self.master_fd, False)  # read only under the lock, by whichever thread serves
+        self._arrived = array.array("i", [0])
         self._slave_keepalive = os.open(
             self.port, os.O_RDWR | os.O_NOCTTY
         )  # keeps the pty up between clients
@@ -122,6 +127,29 @@ class PtyDevice:
         """Bytes from the host (called under the lock)."""
         raise NotImplementedError
 
+    def serve_arrived(self) -> None:
+        """Handle the bytes that have reached the device, if any (caller holds the lock).
+
+        A lockstep rig calls this before each step, so the device's thread never has to win the lock
+        from a host commanding at full speed. Asking the pty how much has arrived costs a fraction of
+        a read, which would also wait for bytes still in the kernel's hands."""
+        fcntl.ioctl(self.master_fd, termios.FIONREAD, self._arrived)
+        if self._arrived[0]:
+            self.serve_pending()
+
+    def serve_pending(self) -> bool:
+        """Handle every byte the host has written so far (caller holds the lock); False once closed."""
+        while True:
+            try:
+                data = os.read(self.master_fd, 4096)
+            except BlockingIOError:
+                return True
+            except OSError:
+                return False
+            if not data:
+                return False
+            self.on_bytes(data)
+
     def _serve(self) -> None:
         while not self._stop.is_set():
             with self.lock:
@@ -129,12 +157,9 @@ class PtyDevice:
             ready, _, _ = select.select([self.master_fd], [], [], 0.005)
             if not ready:
                 continue
-            try:
-                data = os.read(self.master_fd, 4096)
-            except OSError:
-                return
             with self.lock:
-                self.on_bytes(data)
+                if not self.serve_pending():
+                    return
 
 
 class SimulatedRehaStim2(PtyDevice):
