@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn, ParamSpec, TypeVar
@@ -52,8 +53,18 @@ def guarded(func: Callable[P, R]) -> Callable[P, R]:
     return wrapper
 
 
+class Terminated(BaseException):
+    """SIGTERM outside a rig's supervision (loading, analysis, saving): unwinds like Ctrl-C does."""
+
+
+def _raise_terminated(_signum: int, _frame: object) -> None:
+    raise Terminated
+
+
 class OneLineErrors(TyperGroup):
-    """The root command group: wrong arguments get fesexo's one error line (Typer draws a box)."""
+    """The root command group: wrong arguments get fesexo's one error line (Typer draws a box), and
+    SIGTERM at any moment ends the command through its clean-up with exit code 143 (the rig's
+    supervisor takes the signal over while it drives the rig)."""
 
     def main(
         self,
@@ -71,13 +82,19 @@ class OneLineErrors(TyperGroup):
 
         if not standalone_mode:
             return run()
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
         try:
             code = run()
         except typer.Abort:
             err_console.print("[bold red]aborted[/]")
             sys.exit(1)
+        except Terminated:
+            err_console.print("[bold red]stopped by SIGTERM[/] — rerun the command to resume")
+            sys.exit(143)
         except typer.TyperException as exc:  # a usage error (click's ClickException family)
             _usage_error(exc)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
         sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -270,7 +270,9 @@ def run_trial(
     recording = Recording.empty(n)
     start = time.perf_counter()
     gc_was_enabled = gc.isenabled()
-    gc.collect()
+    # the young generations hold what the last trial left behind; a full pass would also walk the
+    # hundreds of thousands of long-lived objects the imports built (0.1-0.3 s on every trial)
+    gc.collect(1)
     gc.disable()
     trial_started = False
     try:

@@ -9,9 +9,11 @@ import textwrap
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import can
 import pytest
 
 from fesexo.errors import DeviceError, SafetyStop
+from fesexo.hardware import cubemars
 from fesexo.hardware import sciencemode2 as sm
 from fesexo.hardware.connect import Devices, open_devices
 from fesexo.hardware.cubemars import MotorFault
@@ -64,6 +66,25 @@ def test_exo_driver_commands_torque_and_reads_the_joint(bench: Bench) -> None:
     assert st.theta_rad == pytest.approx(bench.rig.body.theta_rad, abs=1e-3)
     assert st.theta_rad == pytest.approx(-0.6, abs=0.03)
     assert bench.rig.body.time_s == pytest.approx(1.5, abs=1e-6)  # lockstep: one period per exchange
+
+
+def test_a_plain_python_can_virtual_bus_on_the_rig_channel_drives_the_motor(protocol: Protocol) -> None:
+    """Third-party tools reach the simulated drive with python-can's own virtual interface."""
+    motor_id = protocol.rig.exo.motor_id
+    with SimulatedRig(protocol, "S01") as rig:
+        bus = can.Bus(interface="virtual", channel=rig.can_channel)
+        try:
+            bus.send(
+                can.Message(arbitration_id=motor_id, data=cubemars.ENTER_MOTOR_MODE, is_extended_id=False)
+            )
+            reply = bus.recv(timeout=1.0)
+            assert rig.motor.enabled
+            assert reply is not None and reply.arbitration_id == 0 and reply.is_rx
+            state = cubemars.decode_reply(bytes(reply.data), cubemars.model(protocol.rig.exo.motor_model))
+            assert state.motor_id == motor_id
+            assert state.position_rad == pytest.approx(rig.body.theta_rad, abs=1e-3)
+        finally:
+            bus.shutdown()
 
 
 def test_stimulator_driver_sets_pulse_widths_on_the_body(bench: Bench, protocol: Protocol) -> None:

@@ -102,6 +102,7 @@ class PtyDevice:
             self.port, os.O_RDWR | os.O_NOCTTY
         )  # keeps the pty up between clients
         self.frames_rejected = 0
+        self.frames_overrun = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name=f"sim-{self.name}", daemon=True)
 
@@ -115,7 +116,13 @@ class PtyDevice:
         os.close(self.master_fd)
 
     def write(self, frame: bytes) -> None:
-        os.write(self.master_fd, frame)
+        """To the host; a host that has stopped reading loses what its line cannot hold (an overrun)."""
+        try:
+            written = os.write(self.master_fd, frame)
+        except BlockingIOError:
+            written = 0
+        if written < len(frame):
+            self.frames_overrun += 1
 
     def host_kept_alive(self) -> None:
         """The host sent valid keep-alive traffic up to now (used when simulated time jumps)."""
@@ -130,7 +137,7 @@ class PtyDevice:
     def serve_arrived(self) -> None:
         """Handle the bytes that have reached the device, if any (caller holds the lock).
 
-        A lockstep rig calls this before each step, so the device's thread never has to win the lock
+        A lockstep rig calls this between steps, so the device's thread never has to win the lock
         from a host commanding at full speed. Asking the pty how much has arrived costs a fraction of
         a read, which would also wait for bytes still in the kernel's hands."""
         fcntl.ioctl(self.master_fd, termios.FIONREAD, self._arrived)
