@@ -49,8 +49,8 @@ def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices
             # that never comes is still caught, after LOCKSTEP_TIMEOUT_S of wall time.
             reply_timeout_s = max(reply_timeout_s, LOCKSTEP_TIMEOUT_S)
             ack_timeout_s = max(ack_timeout_s, LOCKSTEP_TIMEOUT_S)
-            # ... and a device answers in no simulated time: waiting for the ack of each update that
-            # changes the output makes it take effect before the next step (lockstep stays deterministic)
+            # ... and a device answers in no simulated time: each update's ack must have come by the
+            # next update (the simulated rig serves the stimulator's input before every step)
             wait_for_updates = True
     # the simulated rig's wire is python-can's virtual bus with a cheaper frame copy (sim/wire.py)
     exo = ExoDrive(

@@ -3,11 +3,13 @@
 RehaStim2: init handshake, channel-list mode at the protocol's frequency, per-channel pulse
 width and current, keep-alive well inside the device's 1200 ms watchdog, acknowledgement
 timeout, stop. UECU: channel setup, a schedule at the stimulation frequency with one event per
-channel, change-event for pulse widths, sync to start, halt to stop. With ``wait_for_updates``
-(the lockstep rig) an update that changes the output waits for its acknowledgement, so it takes
-effect before the rig's next step; a repeat of the last update is checked later, like every
-update on the wall clock. Pulse widths arrive in
-seconds and currents in amperes; drivers convert to each device's integer µs and mA steps.
+channel, change-event for pulse widths, sync to start, halt to stop. Acknowledgements of
+pulse-width updates never hold up the update itself: the next update (or keep-alive) checks
+them, without blocking on the wall clock; with ``wait_for_updates`` (the lockstep rig, whose
+devices answer within a step) those asked before the rig moved on must have come by then,
+waiting out the timeout if not.
+Pulse widths arrive in seconds and currents in amperes; drivers convert to each device's integer
+µs and mA steps.
 """
 
 from __future__ import annotations
@@ -106,7 +108,7 @@ Reply = TypeVar("Reply")
 
 
 class OwedReplies(Generic[Reply]):
-    """The replies a driver is owed, in the order it asked, each with its deadline.
+    """The replies a driver is owed, in the order it asked, each with its deadline and rig time.
 
     ``settle`` matches arriving replies to the oldest one owed; without blocking it returns as soon
     as nothing more has arrived, so a 1 kHz loop can check acknowledgements without waiting. A reply
@@ -121,28 +123,33 @@ class OwedReplies(Generic[Reply]):
         answers: Callable[[Reply, object], bool],
         check: Callable[[Reply, str], None],
         late: Callable[[str], DeviceError],
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.timeout_s = timeout_s
         self._receive, self._answers, self._check, self._late = receive, answers, check, late
-        self._due: deque[tuple[object, str, float]] = deque()
+        self._clock = clock  # the rig's clock (simulated time on a lockstep rig)
+        self._due: deque[tuple[object, str, float, float]] = deque()
 
     def __bool__(self) -> bool:
         return bool(self._due)
 
     def expect(self, key: object, what: str) -> None:
-        self._due.append((key, what, time.monotonic() + self.timeout_s))
+        self._due.append((key, what, time.monotonic() + self.timeout_s, self._clock()))
 
     def clear(self) -> None:
         self._due.clear()
 
-    def settle(self, block: bool) -> Reply | None:
-        """The last reply matched (None if none was); with block, waits until nothing is owed."""
+    def settle(self, block: bool, only_earlier: bool = False) -> Reply | None:
+        """The last reply matched (None if none was); with block, waits until nothing is owed, or
+        with only_earlier, nothing asked at an earlier rig time (what was asked just now, before the
+        rig moved on, is checked without waiting)."""
         last = None
         while self._due:
-            key, what, deadline = self._due[0]
-            reply = self._receive(max(deadline - time.monotonic(), 0.0) if block else 0.0)
+            key, what, deadline, asked_s = self._due[0]
+            wait = block and (not only_earlier or asked_s < self._clock())
+            reply = self._receive(max(deadline - time.monotonic(), 0.0) if wait else 0.0)
             if reply is None:
-                if time.monotonic() < deadline and not block:
+                if time.monotonic() < deadline and not wait:
                     return last
                 self._due.clear()
                 raise self._late(what)
@@ -182,12 +189,12 @@ class RehaStim2:
                 f"stimulator did not acknowledge {what} within {self.ack_timeout_s * 1e3:.0f} ms",
                 hint="check the stimulator link",
             ),
+            clock,
         )
         self._reader = sm.FrameReader()
         self._frames: deque[bytes] = deque()  # complete frames read but not yet handled
         self._packet = 0
         self._last_sent = 0.0
-        self._last_update: sm.StartChannelListMode | None = None
         self.channels: dict[str, int] = {}
         self.current_a: dict[str, float] = {}
         self.running = False
@@ -251,7 +258,6 @@ class RehaStim2:
     def configure(self, channels: dict[str, int], current_a: dict[str, float], frequency_hz: float) -> None:
         self.channels = dict(channels)
         self.current_a = dict(current_a)
-        self._last_update = None
         mask = 0
         for ch in channels.values():
             mask |= 1 << (ch - 1)
@@ -272,16 +278,12 @@ class RehaStim2:
         for muscle, _ch in sorted(self.channels.items(), key=lambda kv: kv[1]):
             pw = self._pw_us(pw_s.get(muscle, 0.0))
             pulses.append(sm.ChannelPulse(0, pw, self._current_ma(muscle) if pw else 0))
-        update = sm.StartChannelListMode(tuple(pulses))
-        changes_output = not self.running or update != self._last_update
-        self._owed.settle(block=False)  # the previous update's ack, if it has come (late ones raise)
-        self._send(update)
-        self._last_update = update
-        if self.wait_for_updates and changes_output:
-            self._await_ack(sm.Command.START_CHANNEL_LIST_MODE_ACK)
-        else:
-            ack = sm.Command.START_CHANNEL_LIST_MODE_ACK
-            self._owed.expect(ack, ack.name)  # checked later, without blocking the loop
+        # the previous update's ack: on the wall clock if it has come (late ones raise); in lockstep it
+        # must be there once the rig has moved on (the device answers within a step), waiting if not
+        self._owed.settle(block=self.wait_for_updates, only_earlier=True)
+        self._send(sm.StartChannelListMode(tuple(pulses)))
+        ack = sm.Command.START_CHANNEL_LIST_MODE_ACK
+        self._owed.expect(ack, ack.name)
         self.running = True
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
@@ -293,7 +295,7 @@ class RehaStim2:
         if self.clock() - self._last_sent >= KEEPALIVE_S:
             self._send(sm.Watchdog())
         if self._owed:
-            self._owed.settle(block=False)
+            self._owed.settle(block=self.wait_for_updates, only_earlier=True)
         if not self._owed:
             self._receive(0.0)  # an unsolicited error report raises here
 
@@ -338,10 +340,10 @@ class UECU:
                 f"UECU did not answer {what} within {self.ack_timeout_s * 1e3:.0f} ms",
                 hint="check the UECU's serial link and power",
             ),
+            clock,
         )
         self._buf = bytearray()
         self._last_sent = 0.0
-        self._last_update: list[uecu.ChangeEventParams] = []
         self.channels: dict[str, int] = {}
         self.current_a: dict[str, float] = {}
         self.events: dict[str, int] = {}
@@ -403,7 +405,6 @@ class UECU:
 
     def configure(self, channels: dict[str, int], current_a: dict[str, float], frequency_hz: float) -> None:
         self.channels, self.current_a = dict(channels), dict(current_a)
-        self._last_update = []
         pw_limit = round(self.device.pulse_width_max_s * 1e6)
         for muscle, ch in channels.items():
             self._request(
@@ -419,17 +420,12 @@ class UECU:
         self._request(uecu.Sync(UECU_SYNC))
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> None:
-        self._owed.settle(block=False)  # replies to the previous update, if they have come (late ones raise)
-        changes = [
-            uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
-            for muscle, event in self.events.items()
-        ]
-        changes_output = not self.running or changes != self._last_update
-        for change in changes:
-            self._post(change)
-        self._last_update = changes
-        if self.wait_for_updates and changes_output:
-            self._owed.settle(block=True)
+        # the previous update's replies, as RehaStim2 checks its acks
+        self._owed.settle(block=self.wait_for_updates, only_earlier=True)
+        for muscle, event in self.events.items():
+            self._post(
+                uecu.ChangeEventParams(event, self._pw_us(pw_s.get(muscle, 0.0)), self._amplitude_ma(muscle))
+            )
         self.running = True
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
@@ -442,7 +438,7 @@ class UECU:
         """The UECU has no host watchdog; re-sending the sync keeps the link checked."""
         if self.clock() - self._last_sent >= KEEPALIVE_S:
             self._post(uecu.Sync(UECU_SYNC))
-        self._owed.settle(block=self.wait_for_updates)
+        self._owed.settle(block=self.wait_for_updates, only_earlier=True)
 
     def stop(self) -> None:
         self.running = False

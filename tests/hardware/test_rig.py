@@ -97,8 +97,10 @@ def test_stimulator_driver_sets_pulse_widths_on_the_body(bench: Bench, protocol:
 
 def test_device_side_limits_refuse_what_the_driver_should_never_send(bench: Bench) -> None:
     stim = bench.devices.stimulator
+    stim.set_pulse_widths({"biceps": 600e-6})  # above the RehaStim 2's 500 µs
+    bench.devices.exo.command_torque(0.0)  # one period: the device has answered
     with pytest.raises(DeviceError, match="refused"):
-        stim.set_pulse_widths({"biceps": 600e-6})  # above the RehaStim 2's 500 µs
+        stim.keep_alive()  # an update's acknowledgement is checked by the driver's next call
     assert not bench.rig.outputs.delivering()
     # the motor node clamps to the AK80-9's own range whatever it is sent
     bench.devices.exo.command_torque(40.0)

@@ -1,11 +1,14 @@
-"""The RehaStim 2 driver against a scripted serial line: what arrives together is each handled."""
+"""Stimulator driver logic against scripted lines and clocks: replies kept, matched and waited for."""
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
+from fesexo.errors import DeviceError
 from fesexo.hardware import sciencemode2 as sm
-from fesexo.hardware.stimulator import RehaStim2, StimulationFault
+from fesexo.hardware.stimulator import OwedReplies, RehaStim2, StimulationFault
 
 
 class _ScriptedPort:
@@ -56,3 +59,34 @@ def test_replies_read_in_one_chunk_are_each_handled_and_an_error_among_them_is_n
     with pytest.raises(StimulationFault, match="electrode"):
         driver.keep_alive()  # the update's ack, then the error report that came with it
     assert not driver.running
+
+
+def test_a_lockstep_driver_waits_only_for_replies_asked_before_the_rig_moved_on() -> None:
+    rig_time_s = [0.0]
+    arrived: list[str] = []
+
+    def receive(timeout_s: float) -> str | None:
+        if arrived:
+            return arrived.pop(0)
+        time.sleep(timeout_s)
+        return None
+
+    owed: OwedReplies[str] = OwedReplies(
+        0.05,
+        receive,
+        lambda reply, key: reply == key,
+        lambda reply, what: None,
+        lambda what: DeviceError(f"{what} never answered"),
+        clock=lambda: rig_time_s[0],
+    )
+    owed.expect("update 1", "update 1")
+    assert owed.settle(block=True, only_earlier=True) is None  # asked at this rig time: not waited for
+    assert owed  # ... and still owed
+    rig_time_s[0] = 0.001  # one step later a lockstep device has answered, or never will
+    with pytest.raises(DeviceError, match="update 1 never answered"):
+        owed.settle(block=True, only_earlier=True)
+    owed.expect("update 2", "update 2")
+    rig_time_s[0] = 0.002
+    arrived.append("update 2")
+    assert owed.settle(block=True, only_earlier=True) == "update 2"
+    assert not owed

@@ -78,8 +78,10 @@ def test_uecu_refuses_changes_beyond_its_channel_limits(
     stim = devices.stimulator
     assert isinstance(stim, UECU)
     stim.current_a["biceps"] = 0.080  # more than the 60 mA the channel was set up with
+    stim.set_pulse_widths({"biceps": 30e-6})
+    devices.exo.command_torque(0.0)  # one period: the device has answered
     with pytest.raises(DeviceError, match="refused"):
-        stim.set_pulse_widths({"biceps": 30e-6})
+        stim.keep_alive()  # an update's replies are checked by the driver's next call
     assert not rig.outputs.delivering()
 
 
@@ -99,8 +101,10 @@ def test_uecu_single_pulse_reaches_the_body_for_one_period(
 def test_silent_uecu_trips_to_the_safe_state(uecu_bench: tuple[SimulatedRig, Devices, Supervisor]) -> None:
     rig, _, sup = uecu_bench
     rig.stimulator.faults.silent = True
+    sup.set_pulse_widths({"biceps": 30e-6, "triceps": 0.0})
+    sup.command_torque(0.0)  # one period: a live device would have answered
     with pytest.raises(SafetyStop, match="did not answer"):
-        sup.set_pulse_widths({"biceps": 30e-6, "triceps": 0.0})
+        sup.set_pulse_widths({"biceps": 30e-6, "triceps": 0.0})  # finds the last update unanswered
     assert sup.tripped and not rig.motor.enabled
 
 

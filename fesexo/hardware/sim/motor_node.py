@@ -27,7 +27,6 @@ from fesexo.hardware.sim.wire import SimulatedCanBus
 
 COMMAND_TIMEOUT_S = 0.1
 HOST_ID = 0
-SERVE_PERIOD_S = 0.01  # lockstep: how often the stimulator's input is served between the host's waits
 MAX_CATCH_UP_STEPS = 200  # a host stalled longer than this many periods: the gap is skipped, not replayed
 
 
@@ -65,9 +64,7 @@ class SimulatedMotorNode:
         self.clock = clock
         self.lockstep = clock is None
         self.faults = MotorFaults()
-        # lockstep: another device's input to serve every SERVE_PERIOD_S of simulated time
-        self.serve_first: Callable[[], object] | None = None
-        self._next_serve_s = 0.0
+        self.serve_first: Callable[[], object] | None = None  # lockstep: the stimulator's input, each step
         self.enabled = False
         self.zero_offset_rad = 0.0
         self.setpoint = MotorCommand()
@@ -161,8 +158,7 @@ class SimulatedMotorNode:
                 self.setpoint = frame
                 self.last_command_s = self.body.time_s
                 if self.lockstep:
-                    if self.serve_first is not None and self.body.time_s >= self._next_serve_s:
-                        self._next_serve_s = self.body.time_s + SERVE_PERIOD_S
+                    if self.serve_first is not None:
                         self.serve_first()
                     self.advance()
             self._reply()

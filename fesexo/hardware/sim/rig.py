@@ -28,7 +28,7 @@ from fesexo.hardware.sim.subject import VirtualSubject, draw_subject
 from fesexo.protocol import Protocol
 
 CLOCKS = ("lockstep", "realtime")
-REALTIME_SWITCH_INTERVAL_S = 0.0002
+SWITCH_INTERVAL_S = 0.0002
 KEEPER_PERIOD_S = 0.02  # real time: how often the body is brought up to date when no frame arrives
 _rig_numbers = itertools.count(1)
 
@@ -80,7 +80,7 @@ class SimulatedRig:
                 self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
             )
         if clock == "lockstep":
-            self.motor.serve_first = self.stimulator.serve_arrived
+            self.motor.serve_first = self.stimulator.serve_step
         self._stop = threading.Event()
         self._keeper: threading.Thread | None = None
         self._switch_interval_s = sys.getswitchinterval()
@@ -109,11 +109,13 @@ class SimulatedRig:
 
     def __enter__(self) -> SimulatedRig:
         self.stimulator.start()
+        # The simulated devices are threads of the host's process. With CPython's default 5 ms GIL
+        # switch interval a device thread that wakes holds up the control loop for milliseconds on
+        # the wall clock, and in lockstep, until it gets the GIL, makes each of the loop's system
+        # calls wake it in vain (lockstep ran 20 % slower); 0.2 ms bounds both.
+        self._switch_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.clock_mode == "realtime":
-            # the simulated stimulator is a thread of the host's process: a short GIL switch interval
-            # (CPython's default is 5 ms) keeps it from holding the control loop for milliseconds
-            self._switch_interval_s = sys.getswitchinterval()
-            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
             self._t0 = time.monotonic()
             self._keeper = threading.Thread(target=self._keep_time, name="sim-body", daemon=True)
             self._keeper.start()
@@ -132,7 +134,7 @@ class SimulatedRig:
         self._stop.set()
         if self._keeper is not None:
             self._keeper.join(timeout=2.0)
-            sys.setswitchinterval(self._switch_interval_s)
+        sys.setswitchinterval(self._switch_interval_s)
         self.motor.stop()
         self.stimulator.stop()
 

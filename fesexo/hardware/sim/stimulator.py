@@ -10,11 +10,8 @@ changes beyond the channel limits, and halts on command.
 
 from __future__ import annotations
 
-import array
-import fcntl
 import os
 import select
-import termios
 import threading
 import time
 import tty
@@ -28,6 +25,8 @@ from fesexo.hardware import uecu
 
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
+SERVE_PERIOD_S = 0.005  # the device thread's housekeeping period
+LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while a lockstep rig serves the device each step
 REHASTIM2 = STIMULATOR_MODELS["rehastim2"]
 
 
@@ -97,12 +96,12 @@ class PtyDevice:
         self.faults = StimulatorFaults()
         self.master_fd, self.port = open_pty()
         os.set_blocking(self.master_fd, False)  # read only under the lock, by whichever thread serves
-        self._arrived = array.array("i", [0])
         self._slave_keepalive = os.open(
             self.port, os.O_RDWR | os.O_NOCTTY
         )  # keeps the pty up between clients
         self.frames_rejected = 0
         self.frames_overrun = 0
+        self._stepped_at = -1e9  # wall time of a lockstep rig's last serve_step
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name=f"sim-{self.name}", daemon=True)
 
@@ -134,18 +133,14 @@ class PtyDevice:
         """Bytes from the host (called under the lock)."""
         raise NotImplementedError
 
-    def serve_arrived(self) -> None:
-        """Handle the bytes that have reached the device, if any (caller holds the lock).
+    def serve(self) -> bool:
+        """Housekeeping, then every byte the host has written so far (caller holds the lock); False
+        once the port is closed.
 
-        A lockstep rig calls this between steps, so the device's thread never has to win the lock
-        from a host commanding at full speed. Asking the pty how much has arrived costs a fraction of
-        a read, which would also wait for bytes still in the kernel's hands."""
-        fcntl.ioctl(self.master_fd, termios.FIONREAD, self._arrived)
-        if self._arrived[0]:
-            self.serve_pending()
-
-    def serve_pending(self) -> bool:
-        """Handle every byte the host has written so far (caller holds the lock); False once closed."""
+        The device's thread calls this when bytes arrive and every few milliseconds. A lockstep rig
+        also calls it before each step: a pty read waits for bytes still in the kernel's hands, so an
+        update the host wrote before its motor command acts from that step on, every run alike."""
+        self.poll()
         while True:
             try:
                 data = os.read(self.master_fd, 4096)
@@ -157,15 +152,27 @@ class PtyDevice:
                 return False
             self.on_bytes(data)
 
+    def serve_step(self) -> None:
+        """A lockstep rig's call before each step (caller holds the lock): serve, and note the time."""
+        self._stepped_at = time.monotonic()
+        self.serve()
+
+    def connected(self) -> bool:
+        """A host is talking to the device (it needs no housekeeping on the wall clock to be found)."""
+        return True
+
     def _serve(self) -> None:
         while not self._stop.is_set():
-            with self.lock:
-                self.poll()
-            ready, _, _ = select.select([self.master_fd], [], [], 0.005)
-            if not ready:
+            if self.connected() and time.monotonic() - self._stepped_at < SERVE_PERIOD_S:
+                # A lockstep rig is stepping and serves the device itself: stay out of its way. Each
+                # wake-up of this thread slows the host's loop for a while (GIL and futex hand-offs
+                # on its system calls): waking every 5 ms made lockstep 20 % slower. The rig stops
+                # stepping when the host waits for a reply; the thread answers within LOCKSTEP_IDLE_S.
+                self._stop.wait(LOCKSTEP_IDLE_S)
                 continue
+            select.select([self.master_fd], [], [], SERVE_PERIOD_S)
             with self.lock:
-                if not self.serve_pending():
+                if not self.serve():
                     return
 
 
@@ -194,6 +201,9 @@ class SimulatedRehaStim2(PtyDevice):
 
     def host_kept_alive(self) -> None:
         self.last_valid_s = self.clock()
+
+    def connected(self) -> bool:
+        return self.initialised  # until then, Init goes out every 500 ms of wall time
 
     def _send(self, msg: sm.Message) -> None:
         frame = bytearray(sm.encode(self._packet, msg))
