@@ -75,7 +75,9 @@ class MuscleState:
         self.gain = 1.0  # trial-to-trial recruitment drift
         self._noise = 0.0
         self._noise_std = noise_std if noisy else 0.0
-        self._noise_time_s = noise_time_s
+        # Ornstein-Uhlenbeck step of the torque noise: decay per period, and the gain of one draw
+        self._noise_decay = dt_s / noise_time_s
+        self._noise_gain = self._noise_std * math.sqrt(2.0 * self._noise_decay)
         self._pw_s = -1.0
         self._current_a = -1.0
         self._recruited = 0.0
@@ -100,8 +102,7 @@ class MuscleState:
                 + (1.0 - self.fitness) * (1.0 - act) / t.recovery_time_s
             )
         if self._noise_std > 0.0:
-            k = self.dt_s / self._noise_time_s
-            self._noise += -self._noise * k + self._noise_std * math.sqrt(2.0 * k) * self._normals()
+            self._noise += -self._noise * self._noise_decay + self._noise_gain * self._normals()
 
     def torque_nm(self, theta_rad: float) -> float:
         """Signed torque the muscle exerts now at this angle."""

@@ -64,7 +64,7 @@ class SimulatedMotorNode:
         self.clock = clock
         self.lockstep = clock is None
         self.faults = MotorFaults()
-        self.serve_first: Callable[[], object] | None = None  # lockstep: the stimulator's input, each step
+        self.serve_stimulator: Callable[[], object] | None = None  # served at each frame (see the rig)
         self.enabled = False
         self.zero_offset_rad = 0.0
         self.setpoint = MotorCommand()
@@ -140,6 +140,8 @@ class SimulatedMotorNode:
             return
         with self.lock:
             self.catch_up()
+            if self.serve_stimulator is not None:
+                self.serve_stimulator()  # what the host sent it before this command acts from now on
             try:
                 frame = cubemars.decode_command(bytes(msg.data), self.model)
             except ProtocolError:
@@ -158,7 +160,5 @@ class SimulatedMotorNode:
                 self.setpoint = frame
                 self.last_command_s = self.body.time_s
                 if self.lockstep:
-                    if self.serve_first is not None:
-                        self.serve_first()
                     self.advance()
             self._reply()

@@ -79,8 +79,11 @@ class SimulatedRig:
             self.stimulator = SimulatedRehaStim2(
                 self.outputs, self.now, self.lock, pulse_period_s=1.0 / protocol.stimulation.frequency_hz
             )
-        if clock == "lockstep":
-            self.motor.serve_first = self.stimulator.serve_step
+        # The drive's frames also serve the stimulator's input (the host sends its updates just before
+        # a motor command): an update acts from that command's period on, in lockstep every run alike,
+        # and the device thread need not wake while the host commands the rig.
+        self.motor.serve_stimulator = self.stimulator.serve_step
+        self.stimulator.lockstep = clock == "lockstep"
         self._stop = threading.Event()
         self._keeper: threading.Thread | None = None
         self._switch_interval_s = sys.getswitchinterval()
@@ -99,6 +102,7 @@ class SimulatedRig:
         A host keeps its stimulator alive through a rest; the jump skips those keep-alive packets,
         so the device is told it heard them (its watchdog still guards every other silence)."""
         with self.lock:
+            self.stimulator.serve()  # what the host sent before the rest (stimulation off) acts first
             if self.outputs.delivering():
                 raise RuntimeError("a rest needs stimulation off first (set the pulse widths to zero)")
             if self.clock_mode == "lockstep":

@@ -26,7 +26,8 @@ from fesexo.hardware import uecu
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
 SERVE_PERIOD_S = 0.005  # the device thread's housekeeping period
-LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while a lockstep rig serves the device each step
+LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while the rig's frames serve the device, lockstep
+WALL_CLOCK_IDLE_S = 0.02  # ... or on the wall clock
 REHASTIM2 = STIMULATOR_MODELS["rehastim2"]
 
 
@@ -85,7 +86,8 @@ def open_pty() -> tuple[int, str]:
 
 
 class PtyDevice:
-    """A simulated serial device: a thread serving the master side of a raw pty."""
+    """A simulated serial device on the master side of a raw pty, served by its own thread while
+    the host waits for it, and by the rig at each motor frame while the host commands the rig."""
 
     name = "device"
 
@@ -101,7 +103,8 @@ class PtyDevice:
         )  # keeps the pty up between clients
         self.frames_rejected = 0
         self.frames_overrun = 0
-        self._stepped_at = -1e9  # wall time of a lockstep rig's last serve_step
+        self._stepped_at = -1e9  # wall time of the rig's last serve_step
+        self.lockstep = False  # set by a lockstep rig
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name=f"sim-{self.name}", daemon=True)
 
@@ -137,9 +140,9 @@ class PtyDevice:
         """Housekeeping, then every byte the host has written so far (caller holds the lock); False
         once the port is closed.
 
-        The device's thread calls this when bytes arrive and every few milliseconds. A lockstep rig
-        also calls it before each step: a pty read waits for bytes still in the kernel's hands, so an
-        update the host wrote before its motor command acts from that step on, every run alike."""
+        The device's thread calls this when bytes arrive and every few milliseconds; the rig calls it
+        at each motor frame. A pty read waits for bytes still in the kernel's hands, so an update the
+        host wrote before its motor command acts from that command's period on, every run alike."""
         self.poll()
         while True:
             try:
@@ -153,7 +156,7 @@ class PtyDevice:
             self.on_bytes(data)
 
     def serve_step(self) -> None:
-        """A lockstep rig's call before each step (caller holds the lock): serve, and note the time."""
+        """The rig's call at each motor frame (caller holds the lock): serve, and note the time."""
         self._stepped_at = time.monotonic()
         self.serve()
 
@@ -164,11 +167,12 @@ class PtyDevice:
     def _serve(self) -> None:
         while not self._stop.is_set():
             if self.connected() and time.monotonic() - self._stepped_at < SERVE_PERIOD_S:
-                # A lockstep rig is stepping and serves the device itself: stay out of its way. Each
-                # wake-up of this thread slows the host's loop for a while (GIL and futex hand-offs
-                # on its system calls): waking every 5 ms made lockstep 20 % slower. The rig stops
-                # stepping when the host waits for a reply; the thread answers within LOCKSTEP_IDLE_S.
-                self._stop.wait(LOCKSTEP_IDLE_S)
+                # The host is commanding the rig, whose frames serve the device: stay out of its way.
+                # Each wake-up of this thread slows the host's loop for a while (GIL and futex
+                # hand-offs on its system calls): waking every 5 ms made lockstep 20 % slower. The
+                # frames stop when the host waits for a reply, and the thread answers within its idle
+                # period, well inside the rig's reply timeout (0.5 s in lockstep, 0.1 s by default).
+                self._stop.wait(LOCKSTEP_IDLE_S if self.lockstep else WALL_CLOCK_IDLE_S)
                 continue
             select.select([self.master_fd], [], [], SERVE_PERIOD_S)
             with self.lock:
@@ -275,14 +279,12 @@ class SimulatedRehaStim2(PtyDevice):
 
     def poll(self) -> None:
         """Housekeeping on the device clock: Init until acknowledged, the 1200 ms watchdog."""
-        now = self.clock()
-        wall = (
-            time.monotonic()
-        )  # Init is repeated in wall time: lockstep time stands still until a trial runs
-        if not self.initialised and wall - self._last_init_s >= INIT_PERIOD_S and not self.faults.silent:
-            self._last_init_s = wall
-            self._send(sm.Init(version=1))
-        if now - self.last_valid_s > WATCHDOG_S and (self.outputs.delivering() or self.mode_ready):
+        if not self.initialised:
+            wall = time.monotonic()  # Init repeats in wall time: lockstep time stands still until steps
+            if wall - self._last_init_s >= INIT_PERIOD_S and not self.faults.silent:
+                self._last_init_s = wall
+                self._send(sm.Init(version=1))
+        if self.clock() - self.last_valid_s > WATCHDOG_S and (self.outputs.delivering() or self.mode_ready):
             self.outputs.stop_all()
             self.mode_ready = False
             self.watchdog_expired += 1
