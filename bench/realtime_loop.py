@@ -80,7 +80,7 @@ def main() -> dict[str, object]:
             "lateness": percentiles_ms(late),
             "misses": int(k.size),
             "misses_by_cause": causes,
-            "worst_miss_ms": float(late.max() * 1e3),
+            "worst_miss_ms": float(late.max() * 1e3) if late.size else float("nan"),
         }
     table(
         f"real-time loop at {1 / c.loop_period_s:.0f} Hz, one full trial each "

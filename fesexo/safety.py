@@ -80,6 +80,7 @@ class Supervisor:
         self._pw_last = dict.fromkeys(channels, 0.0)
         self._last_state: JointState | None = None
         self._last_state_s = 0.0  # rig clock at that reading
+        self._last_reply_s = 0.0  # ... and the bus's receive timestamp of its reply
         self._same_count = 0
         self._last_command_nm = 0.0
 
@@ -131,6 +132,7 @@ class Supervisor:
             )
         self.armed, self.tripped = True, False
         self._last_state, self._last_state_s, self._same_count = state, self.clock(), 0
+        self._last_reply_s = self.exo.last_reply_s
         self.deadline_misses = 0
         self.record("armed", f"at {math.degrees(state.theta_rad):.1f}°")
         return state
@@ -190,10 +192,12 @@ class Supervisor:
             raise self.trip("joint-limit", f"elbow at {math.degrees(state.theta_rad):.1f}°")
         if abs(state.theta_dot_rad_s) > s.velocity_max_rad_s:
             raise self.trip("velocity-limit", f"elbow moving at {math.degrees(state.theta_dot_rad_s):.0f}°/s")
-        last, now = self._last_state, self.clock()
+        last, now, reply_s = self._last_state, self.clock(), self.exo.last_reply_s
         if last is not None:
-            # the joint moves with the rig's clock: a late period on the wall clock allows more motion
-            elapsed_s = max(self.period_s, now - self._last_state_s)
+            # The joint moves with the rig's clock: a late period on the wall clock allows more motion.
+            # The time between the two replies counts too: a host stalled after one reply arrived,
+            # before it read the clock, would otherwise measure too short a span for the motion.
+            elapsed_s = max(self.period_s, now - self._last_state_s, reply_s - self._last_reply_s)
             if abs(state.theta_rad - last.theta_rad) > 3.0 * s.velocity_max_rad_s * elapsed_s:
                 raise self.trip(
                     "encoder-jump",
@@ -214,7 +218,7 @@ class Supervisor:
             )
             if self._same_count > s.encoder_stale_periods and inconsistent:
                 raise self.trip("stale-encoder", f"joint state frozen for {self._same_count} periods")
-        self._last_state, self._last_state_s = state, now
+        self._last_state, self._last_state_s, self._last_reply_s = state, now, reply_s
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> dict[str, float]:
         """Send per-muscle pulse widths within the limits (slew-limited); returns what was sent."""

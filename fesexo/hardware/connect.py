@@ -49,13 +49,12 @@ def open_devices(protocol: Protocol, sim: SimulatedRig | None = None) -> Devices
             # that never comes is still caught, after LOCKSTEP_TIMEOUT_S of wall time.
             reply_timeout_s = max(reply_timeout_s, LOCKSTEP_TIMEOUT_S)
             ack_timeout_s = max(ack_timeout_s, LOCKSTEP_TIMEOUT_S)
-            # ... and a device answers in no simulated time: each update's ack must have come by the
-            # next update (the simulated rig serves the stimulator's input before every step)
+            # ... and a device answers within a step: an update's ack must have come once the rig has
+            # moved on (the simulated rig serves the stimulator's input at every motor frame)
             wait_for_updates = True
-    # the simulated rig's wire is python-can's virtual bus with a cheaper frame copy (sim/wire.py)
-    exo = ExoDrive(
-        exo_rig, reply_timeout_s, bus=SimulatedCanBus(sim.can_channel) if sim is not None else None
-    )
+    # the simulated rig's wire: python-can's virtual bus, a cheaper frame copy, the rig's timestamps
+    bus = SimulatedCanBus(sim.can_channel, clock=sim.now) if sim is not None else None
+    exo = ExoDrive(exo_rig, reply_timeout_s, bus=bus)
     stim: Stimulator
     if rig.stimulator.kind == "uecu":
         stim = UECU(

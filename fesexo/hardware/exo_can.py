@@ -49,6 +49,7 @@ class ExoDrive:
         self._bus = bus
         self.enabled = False
         self.last: JointState | None = None
+        self.last_reply_s = 0.0  # the bus's receive timestamp of that reply (its interface's time base)
 
     def open(self) -> None:
         if self._bus is None:
@@ -89,7 +90,7 @@ class ExoDrive:
             state = JointState(
                 reply.position_rad, reply.velocity_rad_s, reply.torque_nm, reply.temperature_c, reply.fault
             )
-            self.last = state
+            self.last, self.last_reply_s = state, msg.timestamp
             if reply.fault is not MotorFault.NONE:
                 raise MotorFaultError(reply.fault)
             return state
@@ -107,7 +108,7 @@ class ExoDrive:
 
     def command_torque(self, tau_nm: float) -> JointState:
         """Pure torque set-point (K_p = K_d = 0); returns the joint state the drive reports."""
-        return self.command(MotorCommand(torque_nm=tau_nm))
+        return self.command(MotorCommand(0.0, 0.0, 0.0, 0.0, tau_nm))
 
     def disable(self) -> JointState:
         """Zero torque, then exit motor mode."""

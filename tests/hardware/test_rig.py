@@ -232,6 +232,26 @@ def test_the_encoder_jump_bound_follows_the_rig_clock(bench: Bench) -> None:
     _assert_safe(bench, "encoder-jump")
 
 
+def test_a_host_stalled_between_a_reply_and_its_check_does_not_trip_the_jump_check(bench: Bench) -> None:
+    """On the wall clock a host can stall after a reply arrives, before the supervisor reads the
+    clock: the next reading then spans 11 ms of motion while the clock readings differ by 1 ms.
+    The replies' own timestamps tell the real span (this tripped a real-time mpc trial)."""
+    _hold(bench, 50)
+    sup, sim_clock, late_s = bench.supervisor, bench.supervisor.clock, [0.0]
+    sup.clock = lambda: sim_clock() + late_s[0]
+    late_s[0] = 0.010  # this reading is checked 10 ms after its reply arrived
+    _hold(bench, 1)
+    bench.rig.body.time_s += 0.010  # meanwhile the rig's clock runs on and the arm moves 0.9°,
+    bench.rig.body.theta_rad += 0.0157  # impossible in 1 ms, plausible in 11 ms
+    late_s[0] = 0.0  # the next reading is checked on time
+    _hold(bench, 1)
+    assert not sup.tripped
+    _hold(bench, 20)
+    bench.rig.motor.faults.jump_rad = 0.0157
+    with pytest.raises(SafetyStop, match=r"encoder-jump.*in 1\.0 ms"):
+        _hold(bench, 1)
+
+
 def test_motor_zeroes_its_torque_when_commands_stop(bench: Bench) -> None:
     bench.devices.exo.command_torque(2.0)
     assert bench.rig.motor.motor_torque_nm() == pytest.approx(2.0, abs=0.01)

@@ -13,6 +13,7 @@ host's thread, with no GIL contention from a stepping thread.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -53,8 +54,10 @@ class SimulatedMotorNode:
         model_name: str,
         lock: threading.Lock,
         clock: Callable[[], float] | None = None,
+        stamp: Callable[[], float] = time.time,
     ) -> None:
-        """clock: the rig's wall clock (seconds since the rig started) in real time; None in lockstep."""
+        """clock: the rig's wall clock (seconds since the rig started) in real time; None in lockstep.
+        stamp: the clock its replies are timestamped on (the rig's)."""
         self.body = body
         self.outputs = outputs
         self.channel = channel
@@ -71,7 +74,7 @@ class SimulatedMotorNode:
         self.last_command_s = 0.0
         self.frames_rejected = 0
         self._frozen: SensorReading | None = None
-        self._bus = SimulatedCanBus(channel, handler=self._on_frame)
+        self._bus = SimulatedCanBus(channel, handler=self._on_frame, clock=stamp)
 
     def stop(self) -> None:
         self._bus.shutdown()

@@ -71,6 +71,7 @@ class SimulatedRig:
             protocol.rig.exo.motor_model,
             self.lock,
             clock=None if clock == "lockstep" else self.now,
+            stamp=self.now,
         )
         self.stimulator: PtyDevice
         if protocol.rig.stimulator.kind == "uecu":

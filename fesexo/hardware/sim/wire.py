@@ -5,7 +5,8 @@ virtual bus on that channel still hears and is heard), with two changes that mat
 command-and-reply per millisecond: a frame is copied by building a new `can.Message` instead of
 `copy.deepcopy` (a fifth of the cost), and frames wait in a lock-free `queue.SimpleQueue`. A node
 given a ``handler`` (the simulated drive) handles each frame inside the sender's ``send``, so no
-thread hand-off sits between command and reply.
+thread hand-off sits between command and reply. Frames are timestamped on the rig's clock
+(simulated time in lockstep), as a real interface stamps them on its own.
 """
 
 from __future__ import annotations
@@ -21,8 +22,14 @@ from can.interfaces.virtual import VirtualBus, channels_lock
 class SimulatedCanBus(VirtualBus):
     """One node on the simulated rig's CAN channel."""
 
-    def __init__(self, channel: str, handler: Callable[[can.Message], None] | None = None) -> None:
+    def __init__(
+        self,
+        channel: str,
+        handler: Callable[[can.Message], None] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
         super().__init__(channel=channel, receive_own_messages=False)
+        self.clock = clock
         inbox: queue.SimpleQueue[can.Message] | _SynchronousInbox = (
             queue.SimpleQueue() if handler is None else _SynchronousInbox(handler)
         )
@@ -33,7 +40,7 @@ class SimulatedCanBus(VirtualBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """To every other node on the channel, each its own copy (timestamped now, marked received)."""
         self._check_if_open()
-        timestamp = time.time()
+        timestamp = self.clock()
         data = bytes(msg.data)
         for inbox in self.channel:
             if inbox is not self.queue:
