@@ -2,13 +2,17 @@
 
 Used by calibration procedures and trials alike. Lockstep rigs run it as fast as the machine
 allows; wall-clock rigs are paced to the period, and lateness beyond the protocol's threshold
-counts as a deadline miss for the supervisor. Samples go to preallocated arrays: no disk I/O.
+counts as a deadline miss for the supervisor. A paced loop runs its thread under SCHED_FIFO
+where the system allows it (Linux, root or CAP_SYS_NICE), so other processes cannot preempt it
+mid-period. Samples go to preallocated arrays: no disk I/O.
 """
 
 from __future__ import annotations
 
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +23,38 @@ from fesexo.safety import Supervisor
 TorqueLaw = Callable[[float, JointState], float]
 PulseLaw = Callable[[float, JointState], dict[str, float]]
 IdleWork = Callable[[float, JointState], None]
+
+# SCHED_FIFO priority of a paced loop's thread: above every normal process, below the kernel's
+# interrupt threads (50 on a PREEMPT_RT kernel), which the drivers' I/O depends on
+REALTIME_PRIORITY = 40
+
+
+@contextmanager
+def realtime_scheduling(priority: int = REALTIME_PRIORITY) -> Iterator[str]:
+    """The calling thread under SCHED_FIFO while inside, where allowed; yields what it runs under.
+
+    On a shared 2-core VM this halved the deadline misses of real-time trials and took their p99
+    lateness to zero (bench/README.md). Without the permission the loop runs as before, and the
+    description says how to grant it."""
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except AttributeError:  # no sched_setscheduler on this system (macOS, Windows)
+        refused = False
+    except OSError:
+        refused = True
+    else:
+        try:
+            yield f"SCHED_FIFO priority {priority}"
+        finally:
+            os.sched_setscheduler(0, policy, param)
+        return
+    yield (
+        "normal scheduling (real-time priority not permitted: run as root, or grant CAP_SYS_NICE "
+        "or an rtprio limit)"
+        if refused
+        else "normal scheduling (this system has no SCHED_FIFO)"
+    )
 
 
 @dataclass
@@ -69,6 +105,7 @@ class ControlLoop:
         self.paced = paced
         self.miss_threshold_s = miss_threshold_s
         self.samples_done = 0  # of the last run, also when it was stopped by an exception
+        self.scheduling = "unpaced (lockstep)" if not paced else "not run yet"
 
     def run(self, duration_s: float, torque: TorqueLaw, pulses: PulseLaw | None = None,
             into: Recording | None = None, after: IdleWork | None = None) -> Recording:  # fmt: skip
@@ -82,6 +119,13 @@ class ControlLoop:
         state = self.supervisor.exo.last
         if state is None:
             raise RuntimeError("the rig must be armed before the loop runs")
+        if not self.paced:
+            return self._run(n, rec, state, torque, pulses, after)
+        with realtime_scheduling() as self.scheduling:
+            return self._run(n, rec, state, torque, pulses, after)
+
+    def _run(self, n: int, rec: Recording, state: JointState, torque: TorqueLaw, pulses: PulseLaw | None,
+             after: IdleWork | None) -> Recording:  # fmt: skip
         sup = self.supervisor
         pw = {"biceps": 0.0, "triceps": 0.0}
         next_tick = time.perf_counter()

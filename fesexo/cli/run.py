@@ -17,6 +17,7 @@ from fesexo.cli.rig import connected_rig
 from fesexo.cli.ui import console, guarded
 from fesexo.errors import ConfigError, SessionError
 from fesexo.protocol import CONDITIONS, Protocol, load_protocol
+from fesexo.safety import Supervisor
 from fesexo.session.store import SessionStore, open_session, read_tree, session_path, write_dataset
 from fesexo.trial.model import load_subject_model
 from fesexo.trial.runner import ARRAYS, UNITS, TrialData, run_trial
@@ -142,46 +143,67 @@ def run_trials(
         f"M = {model.plant.gravity_gain_nm:.2f} N·m "
         f"(forearm {subject_attrs['forearm_length_m'] * 100:.0f} cm)"
     )
-    with connected_rig(protocol, subject, realtime) as (sim, _devices, sup), sup.signals():
-        sup.arm(protocol.stimulation.frequency_hz)
-        rig = CalibrationRig(protocol, sup, paced=sim is None or realtime)
-        written = 0
-        for slot in todo:
-            if slot != todo[0] and sched.inter_trial_rest_s > 0 and sim is not None:
-                sim.rest(sched.inter_trial_rest_s)  # the short rest between trials
-            attempts += 1
-            cond = schedule[slot]
-            rig.move(model.theta_rest_rad, 2.0)
-            rig.hold(0.5)
-            if sim is not None:
-                sim.body.start_trial()  # the virtual subject's recruitment drifts from trial to trial
-            header = f"trial {slot + 1}/{len(schedule)} ({cond})"
-            try:
-                data = _run_live(protocol, sup, rig, cond, model, trajectory, header)
-            except BaseException as exc:
-                partial = getattr(exc, "trial", None)
-                if partial is not None:
-                    new = [(e.time_s, e.kind, e.detail) for e in sup.events[written:]]
-                    write_trial(store, attempts, slot, partial, new)
-                    console.print(
-                        f"[red]{header} aborted[/] after {len(partial.t) / 1000:.1f} s; kept as aborted"
-                    )
-                raise
-            new = [(e.time_s, e.kind, e.detail) for e in sup.events[written:]]
-            written = len(sup.events)
-            write_trial(store, attempts, slot, data, new)
-            status[slot] = "complete"
-            console.print(
-                f"{header}: RMS error {data.rms_error_deg:.2f}°, "
-                f"mean τ_exo² {data.mean_sq_tau_exo:.3f} N²·m², "
-                f"deadline misses {data.deadline_misses}, {data.wall_s:.1f} s"
-            )
-            if (
-                sum(1 for s in status.values() if s == "complete") == sched.rest_after_trial
-                and slot != todo[-1]
-            ):
-                _rest_break(protocol, sim, yes)
-        sup.release()
+    rig_supervisor: Supervisor | None = None
+    written = 0  # the supervisor's events already in the session file
+
+    def pending_events() -> list[tuple[float, str, str]]:
+        nonlocal written
+        if rig_supervisor is None:
+            return []
+        new = [(e.time_s, e.kind, e.detail) for e in rig_supervisor.events[written:]]
+        written = len(rig_supervisor.events)
+        return new
+
+    try:
+        with connected_rig(protocol, subject, realtime) as (sim, _devices, sup), sup.signals():
+            rig_supervisor = sup
+            sup.arm(protocol.stimulation.frequency_hz)
+            rig = CalibrationRig(protocol, sup, paced=sim is None or realtime)
+            for slot in todo:
+                if slot != todo[0] and sched.inter_trial_rest_s > 0 and sim is not None:
+                    sim.rest(sched.inter_trial_rest_s)  # the short rest between trials
+                attempts += 1
+                cond = schedule[slot]
+                rig.move(model.theta_rest_rad, 2.0)
+                rig.hold(0.5)
+                if rig.loop.paced and slot == todo[0]:
+                    console.print(f"1 kHz loop on the wall clock: {rig.loop.scheduling}")
+                if sim is not None:
+                    sim.body.start_trial()  # the virtual subject's recruitment drifts from trial to trial
+                header = f"trial {slot + 1}/{len(schedule)} ({cond})"
+                try:
+                    data = _run_live(protocol, sup, rig, cond, model, trajectory, header)
+                except BaseException as exc:
+                    partial = getattr(exc, "trial", None)
+                    if partial is not None:
+                        write_trial(store, attempts, slot, partial, pending_events())
+                        console.print(
+                            f"[red]{header} aborted[/] after {len(partial.t) / 1000:.1f} s; kept as aborted"
+                        )
+                    raise
+                write_trial(store, attempts, slot, data, pending_events())
+                status[slot] = "complete"
+                console.print(
+                    f"{header}: RMS error {data.rms_error_deg:.2f}°, "
+                    f"mean τ_exo² {data.mean_sq_tau_exo:.3f} N²·m², "
+                    f"deadline misses {data.deadline_misses}, {data.wall_s:.1f} s"
+                )
+                if (
+                    sum(1 for s in status.values() if s == "complete") == sched.rest_after_trial
+                    and slot != todo[-1]
+                ):
+                    _rest_break(protocol, sim, yes)
+            sup.release()
+    except BaseException as exc:
+        # A stop outside a trial (arming, the moves and rests between trials) keeps its events too,
+        # written once the rig is safe; if they cannot be written, the stop is still what is reported.
+        try:
+            events = pending_events()
+            if events:
+                store.update(lambda f: store.add_events(f, events))
+        except Exception as write_exc:
+            exc.add_note(f"the stop's safety events could not be saved: {write_exc}")
+        raise
     done = sum(1 for s in status.values() if s == "complete")
     console.print(f"[bold green]{done}/{len(schedule)} trials complete[/]")
 

@@ -150,6 +150,19 @@ def test_each_device_fault_reaches_the_safe_state_and_the_rig_can_be_rearmed(
         cm.__exit__(None, None, None)
 
 
+def _capturing(rigs: list[SimulatedRig]) -> Callable[..., Any]:
+    """fesexo run's connected_rig, noting each simulated rig it opens."""
+
+    @contextmanager
+    def capturing_rig(*args: Any, **kwargs: Any) -> Iterator[Any]:
+        with connected_rig(*args, **kwargs) as triple:
+            assert triple[0] is not None  # the simulated rig
+            rigs.append(triple[0])
+            yield triple
+
+    return capturing_rig
+
+
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and_the_trial_is_run_again(
     fault: str,
@@ -162,14 +175,7 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
     path = tmp_path / f"{subject}.h5"
     shutil.copy(calibrated[subject][1], path)
     rigs: list[SimulatedRig] = []
-    real_connected_rig, real_run_trial = connected_rig, run_trial  # what fesexo.cli.run calls
-
-    @contextmanager
-    def capturing_rig(*args: Any, **kwargs: Any) -> Iterator[Any]:
-        with real_connected_rig(*args, **kwargs) as triple:
-            assert triple[0] is not None  # the simulated rig
-            rigs.append(triple[0])
-            yield triple
+    real_run_trial = run_trial  # what fesexo.cli.run calls
 
     def run_trial_with_fault(*args: Any) -> Any:
         live_view, done = args[6], [False]
@@ -182,7 +188,7 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
 
         return real_run_trial(*args[:6], on_sample)  # type: ignore[call-arg]
 
-    monkeypatch.setattr(cli_run, "connected_rig", capturing_rig)
+    monkeypatch.setattr(cli_run, "connected_rig", _capturing(rigs))
     monkeypatch.setattr(cli_run, "run_trial", run_trial_with_fault)
     command = ["run", "--subject", subject, "--sessions", str(tmp_path), "--condition", condition, "--yes"]
     failed = CliRunner().invoke(app, command)
@@ -261,3 +267,32 @@ def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
         trial = caught.value.trial  # type: ignore[attr-defined]
         budget = protocol.safety.deadline_miss_budget
         assert trial.status == "aborted" and 800 < len(trial.t) <= 800 + budget + 2
+
+
+def test_a_stop_between_trials_is_recorded_in_the_session_file(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A drive fault while the arm is moved to the start of a trial: no trial to keep, but the stop's
+    events are in the file (they were lost before: only a trial's write carried them)."""
+    subject = SUBJECTS[0]
+    path = tmp_path / f"{subject}.h5"
+    shutil.copy(calibrated[subject][1], path)
+    rigs: list[SimulatedRig] = []
+
+    class DriveFailsOnTheWay(CalibrationRig):
+        def move(self, target_rad: float, duration_s: float) -> Any:
+            rigs[-1].motor.faults.error_code = MotorFault.OVER_TEMPERATURE
+            return super().move(target_rad, duration_s)
+
+    monkeypatch.setattr(cli_run, "connected_rig", _capturing(rigs))
+    monkeypatch.setattr(cli_run, "CalibrationRig", DriveFailsOnTheWay)
+    command = ["run", "--subject", subject, "--sessions", str(tmp_path), "--trials", "1", "--yes"]
+    failed = CliRunner().invoke(app, command)
+    assert failed.exit_code == 3, failed.output
+    assert not rigs[-1].motor.enabled and not rigs[-1].outputs.delivering()
+    with h5py.File(path, "r") as f:
+        assert len(f.get("trials", {})) == 0
+        events = {
+            (k.decode(), d.decode()) for k, d in zip(f["events/kind"][:], f["events/detail"][:], strict=True)
+        }
+    assert ("device", "exoskeleton drive reports over temperature (code 1)") in events, events

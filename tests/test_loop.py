@@ -1,0 +1,69 @@
+"""The paced loop's scheduling: real-time priority while it runs where allowed, normal otherwise."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+
+import pytest
+
+from fesexo.hardware.connect import open_devices
+from fesexo.hardware.exo_can import JointState
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.loop import REALTIME_PRIORITY, ControlLoop
+from fesexo.protocol import Protocol
+from fesexo.safety import supervise
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling API")
+
+
+@pytest.fixture
+def paced_loop(protocol: Protocol) -> Iterator[ControlLoop]:
+    with SimulatedRig(protocol, "S01", clock="realtime") as rig:
+        devices = open_devices(protocol, rig)
+        sup = supervise(protocol, devices)
+        sup.arm(protocol.stimulation.frequency_hz)
+        try:
+            c = protocol.control
+            yield ControlLoop(
+                sup, c.loop_period_s, c.fes_update_period_s, True, protocol.safety.deadline_miss_threshold_s
+            )
+        finally:
+            sup.release()
+            devices.close()
+
+
+def test_a_paced_loop_runs_under_sched_fifo_and_restores_the_thread_afterwards(
+    paced_loop: ControlLoop, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    policy = {"now": os.SCHED_OTHER, "priority": 0}
+
+    def set_scheduler(pid: int, new: int, param: os.sched_param) -> None:
+        assert pid == 0  # the loop's own thread, nothing else
+        policy["now"], policy["priority"] = new, param.sched_priority
+
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: policy["now"])
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(policy["priority"]))
+    monkeypatch.setattr(os, "sched_setscheduler", set_scheduler)
+    seen: set[tuple[int, int]] = set()
+
+    def torque(_t: float, _st: JointState) -> float:
+        seen.add((policy["now"], policy["priority"]))
+        return 0.0
+
+    paced_loop.run(0.03, torque)
+    assert seen == {(os.SCHED_FIFO, REALTIME_PRIORITY)}
+    assert (policy["now"], policy["priority"]) == (os.SCHED_OTHER, 0)
+    assert paced_loop.scheduling == f"SCHED_FIFO priority {REALTIME_PRIORITY}"
+
+
+def test_without_permission_the_loop_runs_normally_and_says_how_to_grant_it(
+    paced_loop: ControlLoop, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def refuse(pid: int, new: int, param: os.sched_param) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    rec = paced_loop.run(0.03, lambda _t, _st: 0.0)
+    assert len(rec.t) == 30
+    assert "CAP_SYS_NICE" in paced_loop.scheduling and paced_loop.scheduling.startswith("normal")
