@@ -5,8 +5,9 @@ MPC solving alongside in its worker process. A miss is a period that ended more 
 protocol's threshold late; each is attributed to what that period did besides the torque
 command: an FES update, an MPC request/result, or nothing of fesexo's own (host scheduling).
 Target: p99 lateness ≤ 0.2 ms and no miss over 1 ms caused by fesexo itself. A first row runs
-a bare 1 kHz sleep loop of the same length in the same process: the host's own misses, which
-no code of fesexo's can remove (a shared VM without an RT kernel or an isolated core).
+a bare 1 kHz sleep loop of the same length in the same process, under the same scheduling as
+the control loop (SCHED_FIFO where allowed): the host's own misses, which no code of fesexo's
+can remove (a shared VM without an RT kernel or an isolated core).
 
     python bench/realtime_loop.py
 """
@@ -23,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import percentiles_ms, run_one_trial, save, table
 from fesexo.errors import FesexoError
+from fesexo.loop import realtime_scheduling
 from fesexo.protocol import CONDITIONS, load_protocol
 
 
@@ -49,7 +51,8 @@ def main() -> dict[str, object]:
     fes_every = round(c.fes_update_period_s / c.loop_period_s)
     mpc_every = round(c.mpc.sample_time_s / c.loop_period_s)
     results: dict[str, dict[str, object]] = {}
-    host = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
+    with realtime_scheduling() as scheduling:
+        host = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
     results["host (bare loop)"] = {
         "status": "complete",
         "samples": int(host.size),
@@ -84,7 +87,7 @@ def main() -> dict[str, object]:
         }
     table(
         f"real-time loop at {1 / c.loop_period_s:.0f} Hz, one full trial each "
-        f"(miss: > {threshold_s * 1e3:.1f} ms late)",
+        f"(miss: > {threshold_s * 1e3:.1f} ms late; {scheduling})",
         ["condition", "status", "median ms", "p99 ms", "max ms", "misses", "fes", "mpc", "other"],
         [
             [
@@ -99,7 +102,7 @@ def main() -> dict[str, object]:
             for cond, r in results.items()
         ],
     )
-    out = {"threshold_ms": threshold_s * 1e3, "conditions": results}
+    out = {"threshold_ms": threshold_s * 1e3, "scheduling": scheduling, "conditions": results}
     save("realtime_loop", out)
     return out
 

@@ -10,8 +10,11 @@ changes beyond the channel limits, and halts on command.
 
 from __future__ import annotations
 
+import array
+import fcntl
 import os
 import select
+import termios
 import threading
 import time
 import tty
@@ -98,6 +101,7 @@ class PtyDevice:
         self.faults = StimulatorFaults()
         self.master_fd, self.port = open_pty()
         os.set_blocking(self.master_fd, False)  # read only under the lock, by whichever thread serves
+        self._arrived = array.array("i", [0])  # FIONREAD's answer
         self._slave_keepalive = os.open(
             self.port, os.O_RDWR | os.O_NOCTTY
         )  # keeps the pty up between clients
@@ -156,8 +160,17 @@ class PtyDevice:
             self.on_bytes(data)
 
     def serve_step(self) -> None:
-        """The rig's call at each motor frame (caller holds the lock): serve, and note the time."""
+        """The rig's call at each motor frame (caller holds the lock): serve, and note the time.
+
+        On the wall clock only what has already reached the device is read: a read when nothing
+        has would wait for the kernel to pass on bytes still in flight, inside the host's 1 kHz
+        period (misses gathered at FES updates); they are served at a later frame instead."""
         self._stepped_at = time.monotonic()
+        if not self.lockstep:
+            fcntl.ioctl(self.master_fd, termios.FIONREAD, self._arrived)
+            if not self._arrived[0]:
+                self.poll()
+                return
         self.serve()
 
     def connected(self) -> bool:
