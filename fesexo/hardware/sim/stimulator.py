@@ -29,8 +29,7 @@ from fesexo.hardware import uecu
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
 SERVE_PERIOD_S = 0.005  # the device thread's housekeeping period
-LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while the rig's frames serve the device, lockstep
-WALL_CLOCK_IDLE_S = 0.02  # ... or on the wall clock
+LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while a lockstep rig's frames serve the device
 REHASTIM2 = STIMULATOR_MODELS["rehastim2"]
 
 
@@ -179,13 +178,15 @@ class PtyDevice:
 
     def _serve(self) -> None:
         while not self._stop.is_set():
-            if self.connected() and time.monotonic() - self._stepped_at < SERVE_PERIOD_S:
-                # The host is commanding the rig, whose frames serve the device: stay out of its way.
-                # Each wake-up of this thread slows the host's loop for a while (GIL and futex
+            if self.lockstep and self.connected() and time.monotonic() - self._stepped_at < SERVE_PERIOD_S:
+                # A lockstep host is stepping the rig, whose frames serve the device: stay out of its
+                # way. Each wake-up of this thread slows the host's loop for a while (GIL and futex
                 # hand-offs on its system calls): waking every 5 ms made lockstep 20 % slower. The
-                # frames stop when the host waits for a reply, and the thread answers within its idle
-                # period, well inside the rig's reply timeout (0.5 s in lockstep, 0.1 s by default).
-                self._stop.wait(LOCKSTEP_IDLE_S if self.lockstep else WALL_CLOCK_IDLE_S)
+                # frames stop when the host waits for a reply, and the thread answers within
+                # LOCKSTEP_IDLE_S, well inside a lockstep rig's 0.5 s reply timeout. On the wall clock
+                # the host sleeps most of each period, and a waiting host needs its answer within the
+                # protocol's ack timeout (0.1 s): the thread keeps its 5 ms round there.
+                self._stop.wait(LOCKSTEP_IDLE_S)
                 continue
             select.select([self.master_fd], [], [], SERVE_PERIOD_S)
             with self.lock:
