@@ -71,17 +71,9 @@ def model(name: str) -> MotorModel:
         raise ProtocolError(f"unknown motor model {name!r}; known: {', '.join(MOTOR_MODELS)}") from None
 
 
-def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
-    """Map x (clamped to [lo, hi]) onto an unsigned code of ``bits`` bits, truncating."""
-    return _Field(lo, hi, bits).encode(x)
-
-
-def uint_to_float(code: int, lo: float, hi: float, bits: int) -> float:
-    return _Field(lo, hi, bits).decode(code)
-
-
 class _Field:
-    """One linearly mapped field of a frame: its range and width, with the arithmetic kept exact."""
+    """One linearly mapped field of a frame: x in [lo, hi] onto an unsigned code of ``bits`` bits
+    (clamped, truncating toward the lower code), and back."""
 
     __slots__ = ("hi", "lo", "span", "top")
 

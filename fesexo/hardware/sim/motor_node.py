@@ -67,7 +67,7 @@ class SimulatedMotorNode:
         self.clock = clock
         self.lockstep = clock is None
         self.faults = MotorFaults()
-        self.serve_stimulator: Callable[[], object] | None = None  # served at each frame (see the rig)
+        self.serve_stimulator: Callable[[], None] | None = None  # served at each frame (see the rig)
         self.enabled = False
         self.zero_offset_rad = 0.0
         self.setpoint = MotorCommand()
