@@ -23,12 +23,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from fesexo.cli.calibrate import run_calibration
 from fesexo.cli.report import produce_report
 from fesexo.cli.run import run_trials
-from fesexo.cli.ui import console, err_console, guarded
+from fesexo.cli.ui import Terminated, console, err_console, guarded
 from fesexo.errors import ConfigError, FesexoError, SessionError
 from fesexo.protocol import Protocol, builtin_protocols_dir, load_protocol
 from fesexo.session.store import STEPS, open_session, session_path, steps_done
 
 POLL_S = 0.5
+TERMINATE_GRACE_S = 5.0  # SIGTERM: how long a worker may take to reach its safe state
 
 
 def subject_ids(n: int) -> list[str]:
@@ -143,7 +144,15 @@ def run_study(
                 if all(f.done() for f in futures.values()):
                     break
                 time.sleep(POLL_S)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, Terminated) as stop:
+            if isinstance(stop, Terminated):  # sent to this process alone: end the workers too
+                workers = multiprocessing.active_children()
+                for worker in workers:
+                    worker.terminate()  # a worker driving its rig trips to the safe state …
+                for worker in workers:
+                    worker.join(timeout=TERMINATE_GRACE_S)
+                    if worker.is_alive():  # … and would go on to its next subject: stop it
+                        worker.kill()
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     console.print(f"study finished in {time.monotonic() - started:.0f} s")

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -61,3 +65,47 @@ def test_study_refuses_a_hardware_protocol(tmp_path: Path, default_text: str) ->
     )
     assert done.returncode == 2 and "simulated rig" in done.stderr
     assert not (tmp_path / "s").exists()
+
+
+def _state(pid: int) -> str | None:
+    """The process's state letter from /proc (None once it is gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return None
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+def test_sigterm_stops_a_study_and_its_workers_promptly(tmp_path: Path) -> None:
+    """SIGTERM reaches the study's process only; its workers must not run the study on alone."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fesexo", "study", "--subjects", "4", "--jobs", "2", "--sessions",
+         str(tmp_path / "sessions"), "--out", str(tmp_path / "reports")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    sessions, deadline = tmp_path / "sessions", time.monotonic() + 180
+    while not any(sessions.glob("*.h5")) and time.monotonic() < deadline:
+        time.sleep(0.5)  # until the workers are calibrating (a session file exists)
+    workers = _children(proc.pid)  # the pool's workers (and multiprocessing's resource tracker)
+    assert workers, "no worker processes were started"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err[-2000:]
+    assert "stopped by SIGTERM" in err
+    deadline = time.monotonic() + 15
+    while any(_state(w) not in (None, "Z", "X") for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert all(_state(w) in (None, "Z", "X") for w in workers), "workers still running the study"
