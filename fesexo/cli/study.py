@@ -144,15 +144,15 @@ def run_study(
                 if all(f.done() for f in futures.values()):
                     break
                 time.sleep(POLL_S)
-        except (KeyboardInterrupt, Terminated) as stop:
-            if isinstance(stop, Terminated):  # sent to this process alone: end the workers too
-                workers = multiprocessing.active_children()
-                for worker in workers:
-                    worker.terminate()  # a worker driving its rig trips to the safe state …
-                for worker in workers:
-                    worker.join(timeout=TERMINATE_GRACE_S)
-                    if worker.is_alive():  # … and would go on to its next subject: stop it
-                        worker.kill()
+        except (KeyboardInterrupt, Terminated):
+            # Ctrl-C reaches the workers too, SIGTERM only this process: end them either way
+            workers = multiprocessing.active_children()
+            for worker in workers:
+                worker.terminate()  # a worker driving its rig trips to the safe state …
+            for worker in workers:
+                worker.join(timeout=TERMINATE_GRACE_S)
+                if worker.is_alive():  # … and would go on to its next subject: stop it
+                    worker.kill()
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     console.print(f"study finished in {time.monotonic() - started:.0f} s")
