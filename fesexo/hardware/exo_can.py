@@ -108,7 +108,7 @@ class ExoDrive:
 
     def command_torque(self, tau_nm: float) -> JointState:
         """Pure torque set-point (K_p = K_d = 0); returns the joint state the drive reports."""
-        return self.command(MotorCommand(0.0, 0.0, 0.0, 0.0, tau_nm))
+        return self.command(MotorCommand(torque_nm=tau_nm))
 
     def disable(self) -> JointState:
         """Zero torque, then exit motor mode."""
