@@ -239,12 +239,23 @@ class Supervisor:
             step = self.safety.pw_slew_max_s
             last = self._pw_last[muscle]
             sent[muscle] = min(max(pw, last - step), last + step)
+        self._send_pulse_widths(sent)
+        return sent
+
+    def stimulation_off(self) -> None:
+        """Every pulse width to zero at once: stopping is not slew-limited (a fault stops at once too),
+        so nothing stimulates after this, whatever the last pulse widths were."""
+        self._check_signal()
+        if not self.armed:
+            raise SafetyStop("rig is not armed", hint="arm the rig before stimulating")
+        self._send_pulse_widths(dict.fromkeys(self.channels, 0.0))
+
+    def _send_pulse_widths(self, sent: dict[str, float]) -> None:
         try:
             self.stimulator.set_pulse_widths(sent)
         except DeviceError as exc:
             raise self.trip("stimulator", str(exc)) from exc
         self._pw_last = sent
-        return sent
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
         """One pulse on one muscle's channel, within the same pulse-width limits."""

@@ -121,13 +121,23 @@ ACK_COMMANDS = {
 }
 
 
+def _crc8_of_byte(byte: int) -> int:
+    """CRC-8 (polynomial 0x07) of one byte, bit by bit."""
+    crc = byte
+    for _ in range(8):
+        crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+_CRC8_TABLE = bytes(_crc8_of_byte(b) for b in range(256))
+
+
 def crc8(data: bytes) -> int:
-    """CRC-8, polynomial 0x07, initial value 0, no reflection."""
+    """CRC-8, polynomial 0x07, initial value 0, no reflection (one table lookup per byte)."""
     crc = 0
+    table = _CRC8_TABLE
     for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        crc = table[crc ^ byte]
     return crc
 
 

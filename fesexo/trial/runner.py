@@ -252,8 +252,6 @@ def run_trial(
             solver.submit(min(round(t / dt), n - 1), requests.pop())
 
     def pulses(t: float, st: JointState) -> dict[str, float]:
-        if not fes:
-            return {"biceps": 0.0, "triceps": 0.0}
         r_bi, r_tri = lookup(st.theta_rad)
         alpha = alloc(r_bi, r_tri, state_cell["tau_fes"])
         state_cell["alpha_bi"], state_cell["alpha_tri"] = float(alpha[0]), float(alpha[1])
@@ -285,7 +283,14 @@ def run_trial(
             )
         supervisor.reset_deadline_budget()
         trial_started = True
-        loop.run(n * dt, torque, pulses, into=recording, after=submit if solver is not None else None)
+        # without FES the stimulator is only kept alive: its pulse widths stay zero
+        loop.run(
+            n * dt,
+            torque,
+            pulses if fes else None,
+            into=recording,
+            after=submit if solver is not None else None,
+        )
     except BaseException as exc:
         done = loop.samples_done if trial_started else 0  # a stop while holding has no trial samples
         data = _fill(data, recording).head(done)
@@ -298,7 +303,7 @@ def run_trial(
             solver.close()
         if gc_was_enabled:
             gc.enable()
-    supervisor.set_pulse_widths({"biceps": 0.0, "triceps": 0.0})  # the trial is over: no stimulation after it
+    supervisor.stimulation_off()  # the trial is over: no stimulation after it
     data = _fill(data, recording)
     data.wall_s = time.perf_counter() - start
     data.deadline_misses = supervisor.deadline_misses

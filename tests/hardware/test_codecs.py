@@ -80,6 +80,20 @@ def test_sciencemode_stuffing_of_special_bytes_and_the_variant() -> None:
     )
 
 
+def test_sciencemode_crc8_has_the_standard_check_value() -> None:
+    assert sm.crc8(b"123456789") == 0xF4  # CRC-8, polynomial 0x07, init 0 ("CRC-8/SMBUS")
+
+
+@given(st.binary(max_size=80))
+def test_sciencemode_crc8_equals_the_bitwise_definition(data: bytes) -> None:
+    crc = 0
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x07) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    assert sm.crc8(data) == crc
+
+
 def test_sciencemode_bad_crc_and_length_are_rejected() -> None:
     frame = bytearray(sm.encode(3, sm.Watchdog()))
     frame[2] ^= 0x01

@@ -95,6 +95,17 @@ def test_stimulator_driver_sets_pulse_widths_on_the_body(bench: Bench, protocol:
     assert bench.rig.body.fes_torque_nm() > 0.0
 
 
+def test_pulse_widths_are_slew_limited_but_stimulation_off_is_immediate(bench: Bench) -> None:
+    step = bench.supervisor.safety.pw_slew_max_s
+    sent = [bench.supervisor.set_pulse_widths({"biceps": 300e-6})["biceps"] for _ in range(4)]
+    assert sent == pytest.approx([step, 2 * step, 3 * step, 300e-6])
+    assert bench.supervisor.set_pulse_widths({"biceps": 0.0})["biceps"] == pytest.approx(300e-6 - step)
+    bench.supervisor.stimulation_off()
+    bench.supervisor.command_torque(0.0)  # a motor frame: the device acts on what was sent before it
+    assert not bench.rig.outputs.delivering()
+    assert bench.supervisor.set_pulse_widths({"biceps": 300e-6})["biceps"] == pytest.approx(step)
+
+
 def test_device_side_limits_refuse_what_the_driver_should_never_send(bench: Bench) -> None:
     stim = bench.devices.stimulator
     stim.set_pulse_widths({"biceps": 600e-6})  # above the RehaStim 2's 500 µs

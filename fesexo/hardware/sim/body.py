@@ -66,9 +66,11 @@ class MuscleState:
         m = np.zeros((3, 3))
         m[:2, :2] = [[0.0, 1.0], [-w * w, -2.0 * w]]
         m[1, 2] = w * w
-        e = expm(m * dt_s)
-        self._a11, self._a12, self._a21, self._a22 = e[0, 0], e[0, 1], e[1, 0], e[1, 1]
-        self._b1, self._b2 = e[0, 2], e[1, 2]
+        # Python floats: numpy scalars here would turn the whole body state into numpy scalars,
+        # whose arithmetic is several times slower (the same IEEE results)
+        e = expm(m * dt_s).tolist()
+        self._a11, self._a12, self._a21, self._a22 = e[0][0], e[0][1], e[1][0], e[1][1]
+        self._b1, self._b2 = e[0][2], e[1][2]
         self.activation = 0.0
         self._activation_rate = 0.0
         self.fitness = 1.0  # μ of the fatigue model, 1 = fresh

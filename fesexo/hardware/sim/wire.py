@@ -5,8 +5,9 @@ virtual bus on that channel still hears and is heard), with two changes that mat
 command-and-reply per millisecond: a frame is copied by building a new `can.Message` instead of
 `copy.deepcopy` (a fifth of the cost), and frames wait in a lock-free `queue.SimpleQueue`. A node
 given a ``handler`` (the simulated drive) handles each frame inside the sender's ``send``, so no
-thread hand-off sits between command and reply. Frames are timestamped on the rig's clock
-(simulated time in lockstep), as a real interface stamps them on its own.
+thread hand-off sits between command and reply (and, as it keeps nothing, without a copy).
+Frames are timestamped on the rig's clock (simulated time in lockstep), as a real interface
+stamps them on its own.
 """
 
 from __future__ import annotations
@@ -38,12 +39,17 @@ class SimulatedCanBus(VirtualBus):
         self.queue = inbox  # type: ignore[assignment]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """To every other node on the channel, each its own copy (timestamped now, marked received)."""
+        """To every other node on the channel: a handler reads the frame itself before send returns,
+        a queue gets its own copy (timestamped now, marked received)."""
         self._check_if_open()
         timestamp = self.clock()
         data = bytes(msg.data)
         for inbox in self.channel:
-            if inbox is not self.queue:
+            if inbox is self.queue:
+                continue
+            if isinstance(inbox, _SynchronousInbox):
+                inbox.handle(msg)
+            else:
                 inbox.put(
                     can.Message(
                         timestamp=timestamp,
@@ -65,10 +71,12 @@ class SimulatedCanBus(VirtualBus):
 
 
 class _SynchronousInbox:
-    """Stands in for a node's receive queue: handles each frame as it is put."""
+    """Stands in for a node's receive queue: handles each frame as it is put. The handler reads
+    the frame while the sender waits and keeps nothing of it, so it is given the sender's frame."""
 
     def __init__(self, handler: Callable[[can.Message], None]) -> None:
-        self._handler = handler
+        self.handle = handler
 
     def put(self, msg: can.Message, block: bool = True, timeout: float | None = None) -> None:
-        self._handler(msg)
+        """What another python-can VirtualBus on the channel calls (it has already copied msg)."""
+        self.handle(msg)
