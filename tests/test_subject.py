@@ -162,3 +162,16 @@ def test_exo_torque_saturates_at_the_actuator_limit() -> None:
     body = Body(draw_subject("S01"), noise=False, torque_limit_nm=18.0)
     body.step(50.0)
     assert body.tau_exo_nm == 18.0
+
+
+def test_the_body_state_stays_in_python_floats() -> None:
+    """numpy scalars anywhere in the state make every 1 kHz step's arithmetic numpy arithmetic:
+    the same numbers, several times slower (lockstep throughput of a trial halves)."""
+    subject = draw_subject("S01")
+    body = Body(subject)
+    for _ in range(50):
+        body.step(0.5, subject.biceps.comfort_pw_at(0.06), 0.0, 0.06, 0.0)
+    reading = body.sense()
+    state = [body.theta_rad, body.theta_dot_rad_s, body.fes_torque_nm(), *reading]
+    state += [m.activation for m in body.muscles.values()]
+    assert all(type(x) is float for x in state), [type(x) for x in state]
