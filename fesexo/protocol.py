@@ -10,6 +10,7 @@ import hashlib
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -217,11 +218,11 @@ class Safety:
     deadline_miss_budget: int
     deadline_miss_threshold_s: float
 
-    @property
+    @cached_property  # read at every 1 kHz command
     def soft_min_rad(self) -> float:
         return self.joint_min_rad + self.soft_limit_margin_rad
 
-    @property
+    @cached_property
     def soft_max_rad(self) -> float:
         return self.joint_max_rad - self.soft_limit_margin_rad
 

@@ -161,17 +161,26 @@ class RecruitmentCurve:
         x = pw - self.threshold_s
         return np.where((pw >= self.pw_min_s) & (x > 0.0), self._torque(x) / self.full_torque_nm(), 0.0)
 
-    def inverse(self, activation: np.ndarray | float) -> np.ndarray:
-        """Pulse width (s) that gives these activations; 0 for none, at most pw_max."""
-        alpha = np.asarray(activation, dtype=float)
+    def inverse(self, activation: np.ndarray | float) -> np.ndarray | float:
+        """Pulse width (s) that gives these activations; 0 for none, at most pw_max, NaN for NaN (a
+        NaN activation is not turned into stimulation: the supervisor stops on the NaN)."""
+        if np.ndim(activation) == 0:
+            return self._inverse_one(float(activation))  # the 1 kHz loop's case, on floats
+        return np.vectorize(lambda x: self._inverse_one(float(x)), otypes=[float])(activation)
+
+    def _inverse_one(self, alpha: float) -> float:
+        if alpha != alpha:
+            return math.nan
+        if alpha <= 0.0:
+            return 0.0
         a, b, c = self.a_nm, self.b_per_s / _US, self.c_s * _US
-        y = np.clip(alpha, 0.0, 1.0) * self.full_torque_nm() + a / (1.0 + math.exp(b * c))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_us = c - np.log(a / y - 1.0) / b
-        pw = np.minimum(self.threshold_s + x_us / _US, self.pw_max_s)
-        pw = np.where(np.isfinite(pw), pw, self.pw_max_s)
+        y = min(alpha, 1.0) * self.full_torque_nm() + a / (1.0 + math.exp(b * c))
+        ratio = a / y - 1.0
+        pw = self.pw_max_s
+        if ratio > 0.0 and b != 0.0:  # otherwise the curve reaches y nowhere below pw_max
+            pw = min(self.threshold_s + (c - math.log(ratio) / b) / _US, pw)
         # at or below pw_min the muscle is not stimulated at all (the curve is not known there)
-        return np.where((alpha <= 0.0) | (pw <= self.pw_min_s), 0.0, pw)
+        return 0.0 if pw <= self.pw_min_s else pw
 
     def activation_response(self, pw_s: np.ndarray, dt_s: float) -> np.ndarray:
         """Activation the model predicts for a pulse-width series starting at rest: recruitment,

@@ -197,6 +197,7 @@ def run_trial(
         np.interp(ref["theta_d"], lookup.grid, lookup.tri),
     )
     fes_every = max(1, round(c.fes_update_period_s / dt))
+    theta_d: list[float] = ref["theta_d"].tolist()  # read every sample: floats, not numpy scalars
     requests: list[Request] = []  # the MPC request of this sample, submitted after its command
     state_cell: dict[str, float] = {
         "tau_exo": 0.0,
@@ -211,9 +212,9 @@ def run_trial(
         data.theta[k], data.theta_dot[k] = st.theta_rad, st.theta_dot_rad_s
         r_bi, r_tri = lookup(st.theta_rad)
         if solver is None:
-            tau = pd(st.theta_rad, st.theta_dot_rad_s, float(ref["theta_d"][k]))
+            tau = pd(st.theta_rad, st.theta_dot_rad_s, theta_d[k])
             if fes and k % fes_every == 0:
-                state_cell["tau_fes"] = fes_p(st.theta_rad, float(ref["theta_d"][k]), r_tri, r_bi)
+                state_cell["tau_fes"] = fes_p(st.theta_rad, theta_d[k], r_tri, r_bi)
         else:
             result = solver.poll(k)
             if result is not None:

@@ -52,6 +52,9 @@ def test_recruitment_fit_predict_and_closed_form_inverse() -> None:
     np.testing.assert_allclose(curve.inverse(curve.predict(pws)), pws, atol=1e-8)
     assert float(curve.inverse(0.0)) == 0.0
     assert float(curve.inverse(1.5)) == pytest.approx(50e-6)  # clamped to pw_max
+    activations = np.linspace(-0.1, 1.2, 27)
+    assert [float(curve.inverse(float(a))) for a in activations] == list(curve.inverse(activations))
+    assert math.isnan(float(curve.inverse(math.nan)))  # never stimulation: the supervisor stops on NaN
     curve.threshold_s = 15e-6  # a muscle already active at the device's smallest pulse width
     at_pw_min = float(curve.predict(20e-6))
     assert at_pw_min > 0.0

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 
 import can
+from can.bus import LOG
 from can.interfaces.virtual import VirtualBus, channels_lock
 
 
@@ -37,6 +38,19 @@ class SimulatedCanBus(VirtualBus):
         with channels_lock:
             self.channel[self.channel.index(self.queue)] = inbox  # type: ignore[call-overload]
         self.queue = inbox  # type: ignore[assignment]
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's recv without its per-frame detours when no filters are set (a host reads
+        one reply a millisecond): the next frame, or None after timeout seconds."""
+        if self.filters or isinstance(self.queue, _SynchronousInbox):
+            return super().recv(timeout)
+        self._check_if_open()
+        try:
+            msg = self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """To every other node on the channel: a handler reads the frame itself before send returns,

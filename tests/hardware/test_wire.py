@@ -1,0 +1,64 @@
+"""The simulated CAN wire behaves as python-can's virtual bus does for the nodes on it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from fesexo.hardware.sim.wire import SimulatedCanBus
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[SimulatedCanBus, SimulatedCanBus]]:
+    a, b = SimulatedCanBus("wire-test"), SimulatedCanBus("wire-test", clock=lambda: 42.0)
+    try:
+        yield a, b
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def _frame(arbitration_id: int, payload: bytes = b"\x01\x02") -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=payload, is_extended_id=False)
+
+
+def test_frames_arrive_in_order_as_received_copies_on_the_senders_clock(
+    pair: tuple[SimulatedCanBus, SimulatedCanBus],
+) -> None:
+    a, b = pair
+    sent = [_frame(i, bytes([i])) for i in range(1, 4)]
+    for msg in sent:
+        b.send(msg)
+    got = [a.recv(timeout=0.1) for _ in sent]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got if m] == [(i, bytes([i])) for i in range(1, 4)]
+    assert all(m is not None and m.is_rx and m.timestamp == 42.0 for m in got)
+    assert all(m is not s for m, s in zip(got, sent, strict=True))
+    assert b.recv(timeout=0.0) is None  # a node does not hear itself
+
+
+def test_recv_waits_up_to_its_timeout_then_gives_none(pair: tuple[SimulatedCanBus, SimulatedCanBus]) -> None:
+    a, _ = pair
+    start = time.perf_counter()
+    assert a.recv(timeout=0.05) is None
+    assert time.perf_counter() - start >= 0.045
+    assert a.recv(timeout=0.0) is None
+
+
+def test_recv_honours_filters(pair: tuple[SimulatedCanBus, SimulatedCanBus]) -> None:
+    a, b = pair
+    a.set_filters([{"can_id": 0x10, "can_mask": 0x7FF, "extended": False}])
+    b.send(_frame(0x11))
+    b.send(_frame(0x10))
+    msg = a.recv(timeout=0.1)
+    assert msg is not None and msg.arbitration_id == 0x10
+    assert a.recv(timeout=0.01) is None
+
+
+def test_a_shut_down_node_refuses_to_receive(pair: tuple[SimulatedCanBus, SimulatedCanBus]) -> None:
+    a, _ = pair
+    a.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.recv(timeout=0.0)
