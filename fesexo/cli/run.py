@@ -16,6 +16,7 @@ from fesexo.calibration.procedures import CalibrationRig
 from fesexo.cli.rig import connected_rig
 from fesexo.cli.ui import console, guarded
 from fesexo.errors import ConfigError, SessionError
+from fesexo.loop import Recording
 from fesexo.protocol import CONDITIONS, Protocol, load_protocol
 from fesexo.safety import Supervisor
 from fesexo.session.store import SessionStore, open_session, read_tree, session_path, write_dataset
@@ -217,6 +218,16 @@ def _rest_break(protocol: Protocol, sim: object, yes: bool) -> None:
         sim.rest(rest)  # type: ignore[attr-defined]
 
 
+def live_line(header: str, k: int, d: TrialData, rec: Recording) -> str:
+    """The live view's line for sample k: the joint as measured, the drive's torque, what was sent."""
+    return (
+        f"{header}  t {d.t[k]:5.2f} s  θ {math.degrees(rec.theta[k]):6.1f}°  "
+        f"θ_d {math.degrees(d.theta_d[k]):6.1f}°  "
+        f"τ_exo {rec.tau_exo[k]:+5.2f} N·m  τ_fes {d.tau_fes_cmd[k]:+5.2f} N·m  "
+        f"pw {rec.pw_biceps[k] * 1e6:3.0f}/{rec.pw_triceps[k] * 1e6:3.0f} µs"
+    )
+
+
 def _run_live(
     protocol: Protocol,
     sup: object,
@@ -229,17 +240,12 @@ def _run_live(
     text = Text(header)
     last = [0.0]
 
-    def on_sample(k: int, d: TrialData) -> None:
+    def on_sample(k: int, d: TrialData, rec: Recording) -> None:
         now = time.perf_counter()
         if now - last[0] < 0.1:
             return
         last[0] = now
-        text.plain = (
-            f"{header}  t {d.t[k]:5.2f} s  θ {math.degrees(d.theta[k]):6.1f}°  "
-            f"θ_d {math.degrees(d.theta_d[k]):6.1f}°  "
-            f"τ_exo {d.tau_exo[k]:+5.2f} N·m  τ_fes {d.tau_fes_cmd[k]:+5.2f} N·m  "
-            f"pw {d.pw_biceps[k] * 1e6:3.0f}/{d.pw_triceps[k] * 1e6:3.0f} µs"
-        )
+        text.plain = live_line(header, k, d, rec)
 
     with Live(text, console=console, refresh_per_second=4, transient=True):
         return run_trial(protocol, sup, rig.loop, cond, model, trajectory, on_sample)  # type: ignore[arg-type]

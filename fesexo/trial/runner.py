@@ -160,7 +160,7 @@ def run_trial(
     condition: str,
     model: SubjectModel,
     trajectory: Trajectory,
-    on_sample: Callable[[int, TrialData], None] | None = None,
+    on_sample: Callable[[int, TrialData, Recording], None] | None = None,
 ) -> TrialData:
     """Run one trial; on a safety stop the partial data are marked aborted and the stop re-raised
     with the data attached as ``exc.trial``."""
@@ -209,7 +209,6 @@ def run_trial(
 
     def torque(t: float, st: JointState) -> float:
         k = min(round(t / dt), n - 1)
-        data.theta[k], data.theta_dot[k] = st.theta_rad, st.theta_dot_rad_s
         r_bi, r_tri = lookup(st.theta_rad)
         if solver is None:
             tau = pd(st.theta_rad, st.theta_dot_rad_s, theta_d[k])
@@ -240,11 +239,10 @@ def run_trial(
                     )
                     state_cell["asked_k"] = k
             tau = state_cell["tau_exo"]
-        data.tau_exo[k] = st.tau_exo_nm
         data.tau_fes_cmd[k] = state_cell["tau_fes"] if fes else 0.0
         data.tau_fes_est[k] = r_bi * state_cell["alpha_bi"] + r_tri * state_cell["alpha_tri"]
-        if on_sample is not None and k % 100 == 0:
-            on_sample(k, data)
+        if on_sample is not None and k % 100 == 0 and k > 0:
+            on_sample(k - 1, data, recording)  # the last sample the loop has recorded
         return tau
 
     def submit(t: float, _st: JointState) -> None:

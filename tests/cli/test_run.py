@@ -16,6 +16,8 @@ import pytest
 from typer.testing import CliRunner
 
 from fesexo.cli import app
+from fesexo.cli import run as run_cli
+from fesexo.cli.run import live_line
 from tests.conftest import SUBJECTS
 
 pytestmark = pytest.mark.slow
@@ -67,16 +69,27 @@ def test_a_full_twenty_trial_session_completes(
     assert "every scheduled trial is complete" in again.output
 
 
-def test_next_trial_of_one_condition(
-    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+def test_next_trial_of_one_condition_with_a_live_view_of_what_was_sent(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     subject = SUBJECTS[2]
     sessions = _copy(calibrated, subject, tmp_path)
+    shown: list[tuple[str, float, float]] = []
+
+    def capture(header: str, k: int, d: Any, rec: Any) -> str:
+        line = live_line(header, k, d, rec)
+        shown.append((line, float(rec.pw_biceps[k] + rec.pw_triceps[k]), float(rec.theta[k])))
+        return line
+
+    monkeypatch.setattr(run_cli, "live_line", capture)
     result = CliRunner().invoke(
         app, ["run", "--subject", subject, "--sessions", str(sessions), "--condition", "mpc-fes"]
     )
     assert result.exit_code == 0, result.output[-3000:]
     assert [c for c, _, _ in _trials(sessions / f"{subject}.h5")] == ["mpc-fes"]
+    # the live view shows the loop's own record: the joint as measured and the pulses sent
+    assert shown and all(theta != 0.0 for _, _, theta in shown)
+    assert any(pw > 0.0 and "pw   0/  0 µs" not in line for line, pw, _ in shown), shown
 
 
 def _start(subject: str, sessions: Path) -> subprocess.Popen[str]:
