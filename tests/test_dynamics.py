@@ -12,6 +12,7 @@ from scipy.integrate import solve_ivp
 
 from fesexo.dynamics import (
     FRICTION_TANH_GAIN,
+    JointStops,
     PlantParams,
     acceleration,
     casadi_dynamics,
@@ -134,3 +135,39 @@ def test_friction_is_smooth_coulomb_plus_viscous() -> None:
         -(0.18 * math.tanh(FRICTION_TANH_GAIN) + 0.039)
     )
     assert acceleration(0.0, 0.0, 0.0, 0.0, p) == 0.0
+
+
+def _textbook_rk4(
+    theta: float, theta_dot: float, tau_exo: float, tau_fes: float, p: PlantParams, dt: float
+) -> tuple[float, float]:
+    def f(th: float, v: float) -> float:
+        return float(acceleration(th, v, tau_exo, tau_fes, p))
+
+    a1 = f(theta, theta_dot)
+    a2 = f(theta + 0.5 * dt * theta_dot, theta_dot + 0.5 * dt * a1)
+    a3 = f(theta + 0.5 * dt * (theta_dot + 0.5 * dt * a1), theta_dot + 0.5 * dt * a2)
+    a4 = f(theta + dt * (theta_dot + 0.5 * dt * a2), theta_dot + dt * a3)
+    v2, v3, v4 = theta_dot + 0.5 * dt * a1, theta_dot + 0.5 * dt * a2, theta_dot + dt * a3
+    return (
+        theta + dt / 6.0 * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4),
+        theta_dot + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    theta=st.one_of(st.floats(-1.6, 0.8), st.sampled_from([-1.2845623294678263, 0.4991641660703783])),
+    theta_dot=st.floats(-6.0, 6.0),
+    tau_exo=st.floats(-12.0, 12.0),
+    tau_fes=st.floats(-5.0, 5.0),
+)
+def test_rk4_step_with_end_stops_is_exactly_the_textbook_step(
+    theta: float, theta_dot: float, tau_exo: float, tau_fes: float
+) -> None:
+    """The step leaves the stops' torque out where it is zero: it must change no number, in the
+    stops, at their edges or anywhere between."""
+    p = draw_subject("S02").plant(JointStops(-1.2845623294678263, 0.4991641660703783))
+    for dt in (1e-3, 0.05):  # 50 ms: stages far from the start, into or out of a stop
+        assert rk4_step(theta, theta_dot, tau_exo, tau_fes, p, dt) == _textbook_rk4(
+            theta, theta_dot, tau_exo, tau_fes, p, dt
+        )
