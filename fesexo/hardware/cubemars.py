@@ -93,103 +93,112 @@ class _Field:
         return code * self.span / self.top + self.lo
 
 
-class _Fields(NamedTuple):
-    position: _Field
-    velocity: _Field
-    kp: _Field
-    kd: _Field
-    torque: _Field
-
-
-_FIELDS: dict[int, tuple[MotorModel, _Fields]] = {}
-
-
-def _fields(m: MotorModel) -> _Fields:
-    """The five fields' mappings of a model, built once per model object (a frame is coded every
-    period; hashing the model's dataclass fields each time would cost more than the coding)."""
-    known = _FIELDS.get(id(m))
-    if known is not None and known[0] is m:
-        return known[1]
-    fields = _Fields(
-        _Field(-m.position_max_rad, m.position_max_rad, 16),
-        _Field(-m.velocity_max_rad_s, m.velocity_max_rad_s, 12),
-        _Field(0.0, m.kp_max, 12),
-        _Field(0.0, m.kd_max, 12),
-        _Field(-m.torque_max_nm, m.torque_max_nm, 12),
-    )
-    _FIELDS[id(m)] = (m, fields)  # the model is kept alive, so its id is never reused for another
-    return fields
-
-
 _SPECIAL_FRAMES = {special.value: special for special in Special}
+_FAULTS = {int(fault): fault for fault in MotorFault}
+
+
+class MitCodec:
+    """The MIT-mode frames of one motor model, its five fields' mappings computed once (a driver
+    and a simulated drive each hold one: a frame is coded every period)."""
+
+    __slots__ = ("kd", "kp", "model", "position", "torque", "velocity")
+
+    def __init__(self, m: MotorModel) -> None:
+        self.model = m
+        self.position = _Field(-m.position_max_rad, m.position_max_rad, 16)
+        self.velocity = _Field(-m.velocity_max_rad_s, m.velocity_max_rad_s, 12)
+        self.kp = _Field(0.0, m.kp_max, 12)
+        self.kd = _Field(0.0, m.kd_max, 12)
+        self.torque = _Field(-m.torque_max_nm, m.torque_max_nm, 12)
+
+    def encode_command(self, cmd: MotorCommand) -> bytes:
+        """The 8 data bytes of a command frame."""
+        p = self.position.encode(cmd.position_rad)
+        v = self.velocity.encode(cmd.velocity_rad_s)
+        kp = self.kp.encode(cmd.kp)
+        kd = self.kd.encode(cmd.kd)
+        t = self.torque.encode(cmd.torque_nm)
+        return bytes((
+            p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF,
+            kd >> 4, ((kd & 0xF) << 4) | (t >> 8), t & 0xFF,
+        ))  # fmt: skip
+
+    def decode_command(self, data: bytes) -> MotorCommand | Special:
+        """A frame the drive receives: a special frame or a set-point."""
+        if len(data) != 8:
+            raise ProtocolError(f"MIT command frame must have 8 data bytes, got {len(data)}")
+        raw = bytes(data)
+        special = _SPECIAL_FRAMES.get(raw)
+        if special is not None:
+            return special
+        return MotorCommand(
+            self.position.decode((raw[0] << 8) | raw[1]),
+            self.velocity.decode((raw[2] << 4) | (raw[3] >> 4)),
+            self.kp.decode(((raw[3] & 0xF) << 8) | raw[4]),
+            self.kd.decode((raw[5] << 4) | (raw[6] >> 4)),
+            self.torque.decode(((raw[6] & 0xF) << 8) | raw[7]),
+        )
+
+    def encode_reply(self, reply: MotorReply) -> bytes:
+        """The 8 data bytes of a drive's reply."""
+        if not 0 <= reply.motor_id <= 0xFF:
+            raise ProtocolError(f"motor id {reply.motor_id} does not fit the reply's id byte")
+        p = self.position.encode(reply.position_rad)
+        v = self.velocity.encode(reply.velocity_rad_s)
+        t = self.torque.encode(reply.torque_nm)
+        temperature = min(max(int(reply.temperature_c), 0), 0xFF)
+        return bytes((
+            reply.motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF,
+            temperature, int(reply.fault),
+        ))  # fmt: skip
+
+    def decode_reply(self, data: bytes) -> MotorReply:
+        """A drive's reply; 6 bytes at least (temperature and error byte optional)."""
+        n = len(data)
+        if not 6 <= n <= 8:
+            raise ProtocolError(f"MIT reply must have 6 to 8 data bytes, got {n}")
+        raw = bytes(data)
+        code = raw[7] if n > 7 else 0
+        fault = _FAULTS.get(code)
+        if fault is None:
+            raise ProtocolError(f"MIT reply has unknown error code {code}")
+        return MotorReply(
+            raw[0],
+            self.position.decode((raw[1] << 8) | raw[2]),
+            self.velocity.decode((raw[3] << 4) | (raw[4] >> 4)),
+            self.torque.decode(((raw[4] & 0xF) << 8) | raw[5]),
+            raw[6] if n > 6 else 0,
+            fault,
+        )
+
+
+_CODECS: dict[int, MitCodec] = {}
+
+
+def codec(m: MotorModel) -> MitCodec:
+    """The codec of a model, built once per model object."""
+    known = _CODECS.get(id(m))
+    if known is not None and known.model is m:
+        return known
+    made = _CODECS[id(m)] = MitCodec(m)  # it keeps the model alive: the id is never reused meanwhile
+    return made
 
 
 def encode_command(cmd: MotorCommand, m: MotorModel) -> bytes:
     """The 8 data bytes of a command frame."""
-    f = _fields(m)
-    p = f.position.encode(cmd.position_rad)
-    v = f.velocity.encode(cmd.velocity_rad_s)
-    kp = f.kp.encode(cmd.kp)
-    kd = f.kd.encode(cmd.kd)
-    t = f.torque.encode(cmd.torque_nm)
-    return bytes((
-        p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF,
-        kd >> 4, ((kd & 0xF) << 4) | (t >> 8), t & 0xFF,
-    ))  # fmt: skip
+    return codec(m).encode_command(cmd)
 
 
 def decode_command(data: bytes, m: MotorModel) -> MotorCommand | Special:
     """A frame the drive receives: a special frame or a set-point."""
-    if len(data) != 8:
-        raise ProtocolError(f"MIT command frame must have 8 data bytes, got {len(data)}")
-    raw = bytes(data)
-    special = _SPECIAL_FRAMES.get(raw)
-    if special is not None:
-        return special
-    f = _fields(m)
-    return MotorCommand(
-        f.position.decode((raw[0] << 8) | raw[1]),
-        f.velocity.decode((raw[2] << 4) | (raw[3] >> 4)),
-        f.kp.decode(((raw[3] & 0xF) << 8) | raw[4]),
-        f.kd.decode((raw[5] << 4) | (raw[6] >> 4)),
-        f.torque.decode(((raw[6] & 0xF) << 8) | raw[7]),
-    )
+    return codec(m).decode_command(data)
 
 
 def encode_reply(reply: MotorReply, m: MotorModel) -> bytes:
     """The 8 data bytes of a drive's reply."""
-    if not 0 <= reply.motor_id <= 0xFF:
-        raise ProtocolError(f"motor id {reply.motor_id} does not fit the reply's id byte")
-    f = _fields(m)
-    p = f.position.encode(reply.position_rad)
-    v = f.velocity.encode(reply.velocity_rad_s)
-    t = f.torque.encode(reply.torque_nm)
-    temperature = min(max(int(reply.temperature_c), 0), 0xFF)
-    return bytes((
-        reply.motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF,
-        temperature, int(reply.fault),
-    ))  # fmt: skip
-
-
-_FAULTS = {int(fault): fault for fault in MotorFault}
+    return codec(m).encode_reply(reply)
 
 
 def decode_reply(data: bytes, m: MotorModel) -> MotorReply:
     """A drive's reply; 6 bytes at least (temperature and error byte optional)."""
-    n = len(data)
-    if not 6 <= n <= 8:
-        raise ProtocolError(f"MIT reply must have 6 to 8 data bytes, got {n}")
-    raw = bytes(data)
-    code = raw[7] if n > 7 else 0
-    fault = _FAULTS.get(code)
-    if fault is None:
-        raise ProtocolError(f"MIT reply has unknown error code {code}")
-    f = _fields(m)
-    return MotorReply(
-        raw[0],
-        f.position.decode((raw[1] << 8) | raw[2]),
-        f.velocity.decode((raw[3] << 4) | (raw[4] >> 4)),
-        f.torque.decode(((raw[4] & 0xF) << 8) | raw[5]),
-        raw[6] if n > 6 else 0,
-        fault,
-    )
+    return codec(m).decode_reply(data)

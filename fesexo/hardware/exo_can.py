@@ -45,6 +45,7 @@ class ExoDrive:
     def __init__(self, rig: ExoRig, reply_timeout_s: float, bus: can.BusABC | None = None) -> None:
         self.rig = rig
         self.model = cubemars.model(rig.motor_model)
+        self.codec = cubemars.codec(self.model)
         self.reply_timeout_s = reply_timeout_s
         self._bus = bus
         self.enabled = False
@@ -86,7 +87,7 @@ class ExoDrive:
                 )
             if msg.arbitration_id == self.rig.motor_id or not msg.data or msg.data[0] != self.rig.motor_id:
                 continue  # our own frame or another node's traffic
-            reply: MotorReply = cubemars.decode_reply(bytes(msg.data), self.model)
+            reply: MotorReply = self.codec.decode_reply(bytes(msg.data))
             state = JointState(
                 reply.position_rad, reply.velocity_rad_s, reply.torque_nm, reply.temperature_c, reply.fault
             )
@@ -104,7 +105,7 @@ class ExoDrive:
         return state
 
     def command(self, cmd: MotorCommand) -> JointState:
-        return self._exchange(cubemars.encode_command(cmd, self.model))
+        return self._exchange(self.codec.encode_command(cmd))
 
     def command_torque(self, tau_nm: float) -> JointState:
         """Pure torque set-point (K_p = K_d = 0); returns the joint state the drive reports."""

@@ -63,6 +63,7 @@ class SimulatedMotorNode:
         self.channel = channel
         self.motor_id = motor_id
         self.model = cubemars.model(model_name)
+        self.codec = cubemars.codec(self.model)
         self.lock = lock
         self.clock = clock
         self.lockstep = clock is None
@@ -130,9 +131,7 @@ class SimulatedMotorNode:
             30,
             self.faults.error_code,
         )
-        msg = can.Message(
-            arbitration_id=HOST_ID, data=cubemars.encode_reply(reply, self.model), is_extended_id=False
-        )
+        msg = can.Message(arbitration_id=HOST_ID, data=self.codec.encode_reply(reply), is_extended_id=False)
         if self.faults.delay_s > 0.0:
             threading.Timer(self.faults.delay_s, self._bus.send, (msg,)).start()
         else:
@@ -146,7 +145,7 @@ class SimulatedMotorNode:
             if self.serve_stimulator is not None:
                 self.serve_stimulator()  # what the host sent it before this command acts from now on
             try:
-                frame = cubemars.decode_command(bytes(msg.data), self.model)
+                frame = self.codec.decode_command(bytes(msg.data))
             except ProtocolError:
                 self.frames_rejected += 1
                 return

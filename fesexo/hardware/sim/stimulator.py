@@ -38,6 +38,7 @@ class StimulationOutputs:
 
     def __init__(self, channel_of: dict[str, int]) -> None:
         self.channel_of = dict(channel_of)
+        self._biceps, self._triceps = channel_of["biceps"], channel_of["triceps"]
         self._pw_s: dict[int, float] = {}
         self._current_a: dict[int, float] = {}
         self._until_s: dict[int, float] = {}  # single pulses end at this time
@@ -58,14 +59,12 @@ class StimulationOutputs:
 
     def muscle_outputs(self, now_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
         """((pw_s, current_a) of the biceps, (pw_s, current_a) of the triceps) at this time."""
-        out = []
-        for muscle in ("biceps", "triceps"):
-            ch = self.channel_of[muscle]
-            if self._until_s.get(ch, -1.0) < now_s:
-                out.append((0.0, 0.0))
-            else:
-                out.append((self._pw_s.get(ch, 0.0), self._current_a.get(ch, 0.0)))
-        return out[0], out[1]
+        return self._output(self._biceps, now_s), self._output(self._triceps, now_s)
+
+    def _output(self, channel: int, now_s: float) -> tuple[float, float]:
+        if self._until_s.get(channel, -1.0) < now_s:
+            return 0.0, 0.0
+        return self._pw_s.get(channel, 0.0), self._current_a.get(channel, 0.0)
 
 
 @dataclass
