@@ -60,6 +60,7 @@ class MuscleState:
         self._normals = normals
         self._noisy = noisy
         self._fatigue = fatigue
+        self._fatigue_constants = (truth.fatigue_min, truth.fatigue_time_s, truth.recovery_time_s)
         self._delay: deque[float] = deque([0.0] * max(1, round(truth.delay_s / dt_s)))
         w = 1.0 / truth.time_to_peak_s
         # exact zero-order-hold discretization of H(s) = ω² / (s + ω)², state [a, ȧ]
@@ -97,11 +98,11 @@ class MuscleState:
         self.activation = self._a11 * a + self._a12 * r + self._b1 * u
         self._activation_rate = self._a21 * a + self._a22 * r + self._b2 * u
         if self._fatigue:
-            t = self.truth
+            fitness_min, fatigue_time_s, recovery_time_s = self._fatigue_constants
             act = min(max(self.activation, 0.0), 1.0)
             self.fitness += self.dt_s * (
-                (t.fatigue_min - self.fitness) * act / t.fatigue_time_s
-                + (1.0 - self.fitness) * (1.0 - act) / t.recovery_time_s
+                (fitness_min - self.fitness) * act / fatigue_time_s
+                + (1.0 - self.fitness) * (1.0 - act) / recovery_time_s
             )
         if self._noise_std > 0.0:
             self._noise += -self._noise * self._noise_decay + self._noise_gain * self._normals()
