@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -18,6 +21,7 @@ from fesexo.hardware import sciencemode2 as sm
 from fesexo.hardware.connect import Devices, open_devices
 from fesexo.hardware.cubemars import MotorFault
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.sim.stimulator import PtyDevice, StimulationOutputs
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor, supervise
 
@@ -286,6 +290,38 @@ def _trace(protocol: Protocol) -> list[float]:
         sup.release()
         devices.close()
         return out
+
+
+class _Recorder(PtyDevice):
+    """A simulated serial device that keeps what it hears."""
+
+    def __init__(self) -> None:
+        super().__init__(StimulationOutputs({"biceps": 1, "triceps": 2}), time.monotonic, threading.Lock())
+        self.heard = bytearray()
+
+    def on_bytes(self, data: bytes) -> None:
+        self.heard += data
+
+
+def test_a_lockstep_device_hears_every_byte_written_before_a_motor_frame() -> None:
+    """Lockstep determinism rests on this: the kernel hands a pty's bytes on in a worker thread,
+    and the device's poll at a motor frame waits for it, as a read would."""
+    device = _Recorder()
+    device.lockstep = True
+    device.start()
+    host = os.open(device.port, os.O_RDWR | os.O_NOCTTY)
+    try:
+        with device.lock:
+            device.serve_step()
+        time.sleep(0.05)  # the device's thread sees a stepping rig and stays out of the way
+        for i in range(300):
+            os.write(host, bytes([i % 251]) * 3)
+            with device.lock:
+                device.serve_step()
+            assert len(device.heard) == 3 * (i + 1), i
+    finally:
+        os.close(host)
+        device.stop()
 
 
 def test_two_lockstep_runs_are_bit_identical(protocol: Protocol) -> None:
