@@ -2,7 +2,8 @@
 
 The simulated rig in lockstep, through the real drivers, codecs and supervisor, exactly as
 `fesexo run` (target: ≥ 20× real time for pd and pd-fes, ≥ 5× for mpc and mpc-fes).
-Each condition runs REPEATS times; the table gives the median and the worst repeat.
+Each condition runs REPEATS times; the table gives the median and the worst repeat (the host
+runs a trial 20 % faster or slower from one minute to the next).
 
     python bench/lockstep_throughput.py
 """
@@ -18,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.common import run_one_trial, save, table
 from fesexo.protocol import CONDITIONS, load_protocol
 
-REPEATS = 3
+REPEATS = 5
 TARGETS = {"pd": 20.0, "pd-fes": 20.0, "mpc": 5.0, "mpc-fes": 5.0}
 
 

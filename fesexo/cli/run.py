@@ -242,10 +242,10 @@ def _run_live(
 
     def on_sample(k: int, d: TrialData, rec: Recording) -> None:
         now = time.perf_counter()
-        if now - last[0] < 0.1:
+        if k == 0 or now - last[0] < 0.1:
             return
         last[0] = now
-        text.plain = live_line(header, k, d, rec)
+        text.plain = live_line(header, k - 1, d, rec)  # the loop's last recorded sample
 
     with Live(text, console=console, refresh_per_second=4, transient=True):
         return run_trial(protocol, sup, rig.loop, cond, model, trajectory, on_sample)  # type: ignore[arg-type]

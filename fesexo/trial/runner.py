@@ -241,8 +241,8 @@ def run_trial(
             tau = state_cell["tau_exo"]
         data.tau_fes_cmd[k] = state_cell["tau_fes"] if fes else 0.0
         data.tau_fes_est[k] = r_bi * state_cell["alpha_bi"] + r_tri * state_cell["alpha_tri"]
-        if on_sample is not None and k % 100 == 0 and k > 0:
-            on_sample(k - 1, data, recording)  # the last sample the loop has recorded
+        if on_sample is not None and k % 100 == 0:
+            on_sample(k, data, recording)  # before sample k: the loop has recorded those before it
         return tau
 
     def submit(t: float, _st: JointState) -> None:

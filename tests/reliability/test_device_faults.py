@@ -91,7 +91,7 @@ def _run_with_fault(
     rig.move(model.theta_rest_rad, 1.0)
     done = [False]
 
-    def on_sample(k: int, _data: Any) -> None:
+    def on_sample(k: int, _data: Any, _rec: Any) -> None:
         if k >= at_k and not done[0]:
             done[0] = True
             inject(sim)
@@ -180,11 +180,11 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
     def run_trial_with_fault(*args: Any) -> Any:
         live_view, done = args[6], [False]
 
-        def on_sample(k: int, data: Any) -> None:
+        def on_sample(k: int, data: Any, rec: Any) -> None:
             if k >= at_k and not done[0]:
                 done[0] = True
                 inject(rigs[-1])
-            live_view(k, data)
+            live_view(k, data, rec)
 
         return real_run_trial(*args[:6], on_sample)  # type: ignore[call-arg]
 

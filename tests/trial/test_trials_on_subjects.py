@@ -14,6 +14,7 @@ import pytest
 from fesexo.calibration.procedures import CalibrationRig
 from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.loop import Recording
 from fesexo.protocol import CONDITIONS, Protocol
 from fesexo.safety import supervise
 from fesexo.trial import solver as solver_module
@@ -126,7 +127,7 @@ def test_the_deadline_budget_is_per_trial_and_misses_before_it_do_not_count(
         cal.move(model.theta_rest_rad, 1.0)
         sup.deadline_misses = budget  # a noisy stretch before the trial used the whole budget
 
-        def five_late_periods(k: int, _data: TrialData) -> None:
+        def five_late_periods(k: int, _data: TrialData, _rec: Recording) -> None:
             if k in (3000, 4000, 5000, 6000, 7000):
                 sup.deadline_missed(0.002)  # as the paced loop reports a late period
 

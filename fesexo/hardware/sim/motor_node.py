@@ -12,6 +12,7 @@ host's thread, with no GIL contention from a stepping thread.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -133,8 +134,13 @@ class SimulatedMotorNode:
         )
         msg = can.Message(arbitration_id=HOST_ID, data=self.codec.encode_reply(reply), is_extended_id=False)
         if self.faults.delay_s > 0.0:
-            threading.Timer(self.faults.delay_s, self._bus.send, (msg,)).start()
+            threading.Timer(self.faults.delay_s, self._send_late, (msg,)).start()
         else:
+            self._bus.send(msg)
+
+    def _send_late(self, msg: can.Message) -> None:
+        """A reply held back by the delay fault; lost if the rig has closed the wire meanwhile."""
+        with contextlib.suppress(can.CanOperationError):  # the wire is gone: nobody is there to hear it
             self._bus.send(msg)
 
     def _on_frame(self, msg: can.Message) -> None:
