@@ -154,9 +154,12 @@ def _textbook_rk4(
     )
 
 
+STOPS = JointStops(math.radians(-73.6), math.radians(28.6))  # the protocol's hard joint limits
+
+
 @settings(max_examples=300, deadline=None)
 @given(
-    theta=st.one_of(st.floats(-1.6, 0.8), st.sampled_from([-1.2845623294678263, 0.4991641660703783])),
+    theta=st.one_of(st.floats(-1.6, 0.8), st.sampled_from([STOPS.theta_min_rad, STOPS.theta_max_rad])),
     theta_dot=st.floats(-6.0, 6.0),
     tau_exo=st.floats(-12.0, 12.0),
     tau_fes=st.floats(-5.0, 5.0),
@@ -166,7 +169,7 @@ def test_rk4_step_with_end_stops_is_exactly_the_textbook_step(
 ) -> None:
     """The step leaves the stops' torque out where it is zero: it must change no number, in the
     stops, at their edges or anywhere between."""
-    p = draw_subject("S02").plant(JointStops(-1.2845623294678263, 0.4991641660703783))
+    p = draw_subject("S02").plant(STOPS)
     for dt in (1e-3, 0.05):  # 50 ms: stages far from the start, into or out of a stop
         assert rk4_step(theta, theta_dot, tau_exo, tau_fes, p, dt) == _textbook_rk4(
             theta, theta_dot, tau_exo, tau_fes, p, dt
