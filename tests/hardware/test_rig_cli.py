@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import serial
 from typer.testing import CliRunner
 
@@ -29,7 +30,8 @@ def test_rig_serve_exposes_a_stimulator_port_another_process_can_use() -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env={**os.environ, "COLUMNS": "400", "PYTHONUNBUFFERED": "1"},
+        # faulthandler: a SIGABRT prints every thread's stack, should the rig not stop
+        env={**os.environ, "COLUMNS": "400", "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"},
     )
     try:
         assert proc.stdout is not None
@@ -44,7 +46,12 @@ def test_rig_serve_exposes_a_stimulator_port_another_process_can_use() -> None:
                 time.sleep(0.01)
         assert any(isinstance(m, sm.Init) for m in got)  # the device greets with Init every 500 ms
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=10)
+        try:
+            out, _ = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            _, stacks = proc.communicate(timeout=10)
+            pytest.fail(f"rig serve did not stop within 10 s of SIGINT; its threads then:\n{stacks}")
         assert proc.returncode == 0
         assert "stopped" in out
     finally:
