@@ -222,9 +222,7 @@ class Supervisor:
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> dict[str, float]:
         """Send per-muscle pulse widths within the limits (slew-limited); returns what was sent."""
-        self._check_signal()
-        if not self.armed:
-            raise SafetyStop("rig is not armed", hint="arm the rig before stimulating")
+        self._ready_to_stimulate()
         sent = {}
         for muscle in self.channels:
             pw = pw_s.get(muscle, 0.0)
@@ -245,10 +243,13 @@ class Supervisor:
     def stimulation_off(self) -> None:
         """Every pulse width to zero at once: stopping is not slew-limited (a fault stops at once too),
         so nothing stimulates after this, whatever the last pulse widths were."""
+        self._ready_to_stimulate()
+        self._send_pulse_widths(dict.fromkeys(self.channels, 0.0))
+
+    def _ready_to_stimulate(self) -> None:
         self._check_signal()
         if not self.armed:
             raise SafetyStop("rig is not armed", hint="arm the rig before stimulating")
-        self._send_pulse_widths(dict.fromkeys(self.channels, 0.0))
 
     def _send_pulse_widths(self, sent: dict[str, float]) -> None:
         try:
@@ -259,9 +260,7 @@ class Supervisor:
 
     def single_pulse(self, muscle: str, pw_s: float) -> None:
         """One pulse on one muscle's channel, within the same pulse-width limits."""
-        self._check_signal()
-        if not self.armed:
-            raise SafetyStop("rig is not armed", hint="arm the rig before stimulating")
+        self._ready_to_stimulate()
         if not math.isfinite(pw_s) or not 0.0 <= pw_s <= self.pw_max_s[muscle] + 1e-12:
             raise self.trip("pw-limit", f"{muscle} single pulse of {pw_s * 1e6:.0f} µs requested")
         try:
