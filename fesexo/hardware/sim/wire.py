@@ -42,7 +42,7 @@ class SimulatedCanBus(VirtualBus):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can's recv without its per-frame detours when no filters are set (a host reads
         one reply a millisecond): the next frame, or None after timeout seconds."""
-        if self.filters or isinstance(self.queue, _SynchronousInbox):
+        if self.filters:
             return super().recv(timeout)
         self._check_if_open()
         try:
