@@ -48,6 +48,13 @@ class OperatorStop(FesexoError):
     exit_code = 1
 
 
+class CalibrationError(FesexoError):
+    """A calibration step could not measure what it needs from this subject on this rig; the steps
+    before it are kept in the session file, and the wizard resumes at this one."""
+
+    exit_code = 5
+
+
 class SessionError(FesexoError):
     """A session file is missing, corrupt, foreign or of an unsupported version."""
 

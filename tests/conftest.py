@@ -49,12 +49,12 @@ def fesexo_cli(*args: str, timeout_s: float = 900.0) -> subprocess.CompletedProc
     )
 
 
-@pytest.fixture(scope="session")
-def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict[str, Any], Path]]:
-    sessions = tmp_path_factory.mktemp("sessions")
+def _calibrate_all(sessions: Path, protocol_file: Path | None) -> dict[str, tuple[dict[str, Any], Path]]:
+    """Calibrate every subject of SUBJECTS through the CLI; each one's `session show --json` and file."""
+    chosen = ["--protocol", str(protocol_file)] if protocol_file is not None else []
 
     def run(subject: str) -> tuple[str, dict[str, Any]]:
-        done = fesexo_cli("calibrate", "--subject", subject, "--sessions", str(sessions), "--yes")
+        done = fesexo_cli("calibrate", "--subject", subject, "--sessions", str(sessions), "--yes", *chosen)
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
         shown = fesexo_cli("session", "show", subject, "--sessions", str(sessions), "--json")
         assert shown.returncode == 0, shown.stderr
@@ -63,3 +63,19 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict
     with ThreadPoolExecutor(max_workers=len(SUBJECTS)) as pool:  # all at once: no core idles at the end
         results = dict(pool.map(run, SUBJECTS))
     return {s: (results[s], sessions / f"{s}.h5") for s in SUBJECTS}
+
+
+@pytest.fixture(scope="session")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict[str, Any], Path]]:
+    """SUBJECTS calibrated with the default protocol: through the realistic body."""
+    return _calibrate_all(tmp_path_factory.mktemp("sessions"), None)
+
+
+@pytest.fixture(scope="session")
+def calibrated_ideal(
+    tmp_path_factory: pytest.TempPathFactory, protocol: Protocol
+) -> dict[str, tuple[dict[str, Any], Path]]:
+    """SUBJECTS calibrated through the ideal body (the controllers' own model plus noise)."""
+    folder = tmp_path_factory.mktemp("ideal")
+    protocol_file = protocol.derive({"rig.body.effects": []}).save(folder / "ideal.toml")
+    return _calibrate_all(folder / "sessions", protocol_file)

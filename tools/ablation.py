@@ -46,14 +46,19 @@ def fesexo(*args: str) -> str:
 
 def calibration_errors(sessions: Path, subjects: list[str]) -> dict[str, float]:
     """The largest error over the cohort of each calibrated quantity against the hidden truth."""
-    rows: dict[str, list[float]] = {"gravity_gain_pct": [], "theta_rest_deg": [], "activation": [],
-                                    "time_to_peak_pct": [], "max_torque_pct": []}  # fmt: skip
+    names = ("gravity_gain_pct", "theta_rest_deg", "static_torque_nm", "activation", "time_to_peak_pct",
+             "max_torque_pct")  # fmt: skip
+    rows: dict[str, list[float]] = {name: [] for name in names}
     for subject in subjects:
         summary = json.loads(fesexo("session", "show", subject, "--sessions", str(sessions), "--json"))
         est, truth = summary["calibration"], summary["truth"]
+        if "torque_map" not in est:  # its calibration could not finish (counted by run_body)
+            continue
         g, tg = est["gravity"], truth["gravity"]
         rows["gravity_gain_pct"].append(100 * abs(g["M_nm"] - tg["M_nm"]) / tg["M_nm"])
         rows["theta_rest_deg"].append(abs(g["theta_rest_deg"] - tg["theta_rest_deg"]))
+        holding = np.array(g["holding_torque_nm"]) - np.array(tg["holding_torque_nm"])
+        rows["static_torque_nm"].append(float(np.max(np.abs(holding))))
         for muscle in ("biceps", "triceps"):
             r, tr = est["recruitment"][muscle], truth["recruitment"][muscle]
             activation = np.abs(np.array(r["curve"]["activation"]) - np.array(tr["curve"]["activation"]))
@@ -69,17 +74,20 @@ def calibration_errors(sessions: Path, subjects: list[str]) -> dict[str, float]:
     return {k: float(np.max(v)) for k, v in rows.items()}
 
 
-def run_body(name: str, effects: list[str], subjects: int, out: Path) -> dict[str, Any]:
+def run_body(name: str, effects: list[str], subjects: int, out: Path, reuse: bool) -> dict[str, Any]:
     folder = out / name
     folder.mkdir(parents=True, exist_ok=True)
     protocol_file = load_protocol().derive({"rig.body.effects": effects}).save(folder / "protocol.toml")
     sessions = folder / "sessions"
     study = ["--subjects", str(subjects), "--sessions", str(sessions), "--protocol", str(protocol_file)]
-    fesexo("study", *study, "--out", str(folder / "figures"))
+    if not (reuse and sessions.exists()):
+        fesexo("study", *study, "--out", str(folder / "figures"))
     report = json.loads(
         fesexo("report", "--sessions", str(sessions), "--json", "--out", str(folder / "report"))
     )
     group = report["group"]
+    if group is None:
+        raise SystemExit(f"{name}: no group statistics ({report['group_missing']})")
     result: dict[str, Any] = {"effects": effects, "subjects": report["n_subjects_in_group"], "conditions": {}}
     for condition in (c["name"] for c in report["conditions"]):
         result["conditions"][condition] = {
@@ -89,14 +97,18 @@ def run_body(name: str, effects: list[str], subjects: int, out: Path) -> dict[st
             "rms_error_forearm_deg": group["rms_error_forearm_deg"]["per_condition"][condition]["mean"],
         }
     ids = [s["subject"] for s in report["subjects"]]
+    shown = [json.loads(fesexo("session", "show", s, "--sessions", str(sessions), "--json")) for s in ids]
+    result["aborted_trials"] = sum(t["status"] == "aborted" for summary in shown for t in summary["trials"])
+    result["calibration_failed"] = sorted(s["subject"] for s in shown if "torque_map" not in s["calibration"])
     result["calibration_max_error"] = calibration_errors(sessions, ids)
     return result
 
 
 def markdown(results: dict[str, dict[str, Any]]) -> str:
     conditions = list(next(iter(results.values()))["conditions"])
+    calibration = ["M %", "θ_rest °", "static N·m", "activation", "T_p %", "max torque %"]
     head = ["body", *[f"{c} τ² (N²m²) / norm. / RMS encoder / forearm (°)" for c in conditions],
-            "M %", "θ_rest °", "activation", "T_p %", "max torque %"]  # fmt: skip
+            "aborted", "not calibrated", *calibration]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for name, r in results.items():
         cells = [name]
@@ -105,8 +117,10 @@ def markdown(results: dict[str, dict[str, Any]]) -> str:
             sq, norm, rms = v["mean_sq_tau_exo_nm2"], v["normalized_sq_tau_exo"], v["rms_error_deg"]
             cells.append(f"{sq:.3f} / {norm:.2f} / {rms:.3f} / {v['rms_error_forearm_deg']:.3f}")
         e = r["calibration_max_error"]
-        cells += [f"{e['gravity_gain_pct']:.1f}", f"{e['theta_rest_deg']:.2f}", f"{e['activation']:.3f}",
-                  f"{e['time_to_peak_pct']:.0f}", f"{e['max_torque_pct']:.0f}"]  # fmt: skip
+        cells += [str(r["aborted_trials"]), ", ".join(r["calibration_failed"]) or "—"]
+        formats = {"gravity_gain_pct": ".1f", "theta_rest_deg": ".2f", "static_torque_nm": ".2f",
+                   "activation": ".3f", "time_to_peak_pct": ".0f", "max_torque_pct": ".0f"}  # fmt: skip
+        cells += [format(e[key], spec) for key, spec in formats.items()]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -116,13 +130,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--subjects", type=int, default=10)
     parser.add_argument("--out", type=Path, default=Path("ablation"))
     parser.add_argument("--only", nargs="*", help="run only these bodies (ideal, an effect, all)")
+    parser.add_argument("--reuse", action="store_true", help="summarize a body's existing sessions again")
     args = parser.parse_args(argv)
     results = {}
     for name, effects in bodies().items():
         if args.only and name not in args.only:
             continue
         print(f"{name}: {effects or 'ideal body'} …", file=sys.stderr, flush=True)
-        results[name] = run_body(name, effects, args.subjects, args.out)
+        results[name] = run_body(name, effects, args.subjects, args.out, args.reuse)
     (args.out / "ablation.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(markdown(results))
     return 0

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fesexo.control.hold import PositionHold, minimum_jerk
+from fesexo.errors import CalibrationError
 from fesexo.hardware.exo_can import JointState
 from fesexo.loop import ControlLoop, PulseLaw, Recording
 from fesexo.protocol import GravityCalibration, Protocol, RecruitmentCalibration, TorqueMapCalibration
@@ -168,9 +169,17 @@ def search_pulse_widths(
         progress(min(pw / ceiling_s, 1.0))
         pw = round((pw + s.pw_search_step_s) * 1e7) / 1e7  # whole 0.1 µs, no float creep
     if accepted is None:
-        raise ValueError(f"the subject accepted no pulse width for the {muscle}")
+        raise CalibrationError(
+            f"the subject accepted no {muscle} pulse width from {s.pw_search_start_s * 1e6:.0f} µs on",
+            hint="check the electrodes and lower the stimulation current, then run the wizard again",
+        )
     if pw_min is None:
-        raise ValueError(f"no measurable {muscle} torque up to the comfort limit {accepted * 1e6:.0f} µs")
+        raise CalibrationError(
+            f"no measurable {muscle} torque (≥ {s.measurable_torque_nm:.2f} N·m) up to the comfort limit "
+            f"{accepted * 1e6:.0f} µs",
+            hint="move the electrodes onto the motor point, or raise rig.stimulator.current_ma."
+            f"{muscle} within the subject's comfort, then run the wizard again (it resumes here)",
+        )
     return pw_min, accepted
 
 

@@ -15,7 +15,7 @@ from fesexo.calibration.gravity import GravityModel
 from fesexo.calibration.recruitment import RecruitmentCurve
 from fesexo.calibration.torque_map import TorqueMap
 from fesexo.cli.ui import console, guarded
-from fesexo.hardware.sim.subject import MuscleTruth
+from fesexo.hardware.sim.subject import MuscleTruth, PassiveJointTruth
 from fesexo.session.store import Session, session_path
 
 app = typer.Typer(help="Inspect session files.", no_args_is_help=True)
@@ -50,6 +50,8 @@ def summarize(session: Session) -> dict[str, Any]:
             "M_nm": g.gravity_gain_nm,
             "theta_rest_deg": math.degrees(g.theta_rest_rad),
             "r2": g.r2,
+            "angle_deg": np.degrees(_angle_grid()).tolist(),
+            "holding_torque_nm": np.asarray(g.predict(_angle_grid())).tolist(),
         }
     if "recruitment" in out["steps_done"]:
         cal["recruitment"] = {}
@@ -88,18 +90,40 @@ def summarize(session: Session) -> dict[str, Any]:
         )
     truth = session.truth()
     if truth is not None:
-        out["truth"] = _truth(truth, curves)
+        effects = session.protocol().rig.body.effects
+        ratio = truth["drive"]["torque_ratio"] if "drive_estimates" in effects else 1.0
+        passive = PassiveJointTruth(**truth["passive"]) if "passive_torque" in effects else None
+        out["truth"] = _truth(truth, curves, ratio, passive)
     out["events"] = [{"time_s": t, "kind": k, "detail": d} for t, k, d in session.events()]
     return out
 
 
-def _truth(truth: dict[str, Any], curves: dict[str, RecruitmentCurve]) -> dict[str, Any]:
-    """The virtual subject's true values, expressed the way the estimates are (for evaluation only)."""
+def _truth(
+    truth: dict[str, Any],
+    curves: dict[str, RecruitmentCurve],
+    torque_ratio: float,
+    passive: PassiveJointTruth | None,
+) -> dict[str, Any]:
+    """The virtual subject's true values, expressed the way the estimates are (for evaluation only).
+
+    Torques are in the drive's units, as calibration measures them: a drive whose true torque
+    constant is ``torque_ratio`` times its datasheet's reports torques 1 / ratio times the true ones
+    (effect drive_estimates); a rig without a torque sensor cannot tell. ``M_true_nm`` is in N·m.
+    ``holding_torque_nm`` is what truly holds the relaxed arm at each angle: gravity and, with the
+    effect passive_torque, the joint's own passive torque, which the gravity model fits with it."""
+    angles = _angle_grid()
+    holding = truth["gravity_gain_nm"] * np.sin(angles - truth["theta_rest_rad"])
+    if passive is not None:
+        holding = holding - np.array([passive.torque_nm(float(a), 0.0) for a in angles])
     out: dict[str, Any] = {
+        "drive_torque_ratio": torque_ratio,
         "gravity": {
-            "M_nm": truth["gravity_gain_nm"],
+            "M_nm": truth["gravity_gain_nm"] / torque_ratio,
+            "M_true_nm": truth["gravity_gain_nm"],
             "theta_rest_deg": math.degrees(truth["theta_rest_rad"]),
             "r2": 1.0,
+            "angle_deg": np.degrees(angles).tolist(),
+            "holding_torque_nm": (holding / torque_ratio).tolist(),
         },
         "recruitment": {},
         "torque_map": {},
@@ -123,7 +147,7 @@ def _truth(truth: dict[str, Any], curves: dict[str, RecruitmentCurve]) -> dict[s
         angles = _angle_grid()
         out["torque_map"][muscle] = {
             "angle_deg": np.degrees(angles).tolist(),
-            "max_torque_nm": [m.sign * m.max_torque_nm(a) * full for a in angles],
+            "max_torque_nm": [m.sign * m.max_torque_nm(a) * full / torque_ratio for a in angles],
             "std_nm": [0.0] * len(angles),
         }
     return out

@@ -47,7 +47,14 @@ PULSE_MODES = ("single", "doublet", "triplet")
 MAPPINGS = ("scale", "none")
 LATENCY_MODELS = ("fixed", "lognormal", "measured")
 # the physics of a real rig the simulated body can add to the controllers' model (docs/virtual-arm.md)
-BODY_EFFECTS = ("stimulator_latency", "compliance")
+BODY_EFFECTS = (
+    "stimulator_latency",
+    "compliance",
+    "passive_torque",
+    "transmission",
+    "drive_estimates",
+    "fes_variability",
+)
 
 if TYPE_CHECKING:  # what a loaded value is
     Angles: TypeAlias = tuple[float, ...]

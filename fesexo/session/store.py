@@ -24,7 +24,7 @@ import numpy as np
 
 from fesexo import __version__
 from fesexo.errors import ConfigError, SessionError
-from fesexo.protocol import Condition, Protocol, scheduled_conditions
+from fesexo.protocol import Condition, Protocol, parse_protocol, scheduled_conditions
 
 FORMAT_VERSION = 2  # 2: the trajectory as run is stored, and the protocol hash covers it
 STEPS = ("gravity", "recruitment", "torque-map")
@@ -390,6 +390,11 @@ class Session:
         with self._read() as f:
             trajectory = _text(f["protocol_trajectory"][()]) if "protocol_trajectory" in f else ""
             return _text(f["protocol"][()]), trajectory
+
+    def protocol(self) -> Protocol:
+        """The protocol as the session ran it (its text and trajectory, as stored)."""
+        text, csv = self.protocol_text()
+        return parse_protocol(text, self.path, trajectory_text=csv or None)
 
     def conditions(self) -> tuple[Condition, ...]:
         """The conditions this session's protocol schedules, as it declares them."""

@@ -35,7 +35,7 @@ from fesexo.calibration.torque_map import TorqueMap
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ConfigError, SessionError
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.hardware.sim.subject import MUSCLE_SIGN, draw_subject
+from fesexo.hardware.sim.subject import MUSCLE_SIGN, virtual_subject
 from fesexo.loop import Recording
 from fesexo.protocol import Protocol
 from fesexo.session.store import STEPS, RecruitmentRecord, Session, TorqueMapRecord
@@ -137,7 +137,9 @@ def stored_curves(session: Session) -> dict[str, RecruitmentCurve]:
 def _subject_step(protocol: Protocol, subject_id: str, path: Path, operator: Operator) -> Session:
     operator.step(1, 4, "subject details and pre-session checklist")
     sim = protocol.rig.kind == "sim"
-    virtual = draw_subject(subject_id, protocol.rig.cohort_seed) if sim else None
+    virtual = (
+        virtual_subject(subject_id, protocol.rig.cohort_seed, protocol.rig.body.effects) if sim else None
+    )
     measured = {  # question -> (the virtual subject's value or a typical one, cm)
         "forearm circumference": virtual.forearm_circumference_m * 100 if virtual else 26.0,
         "forearm length (elbow to wrist)": virtual.forearm_length_m * 100 if virtual else 30.0,

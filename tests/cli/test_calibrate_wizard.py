@@ -16,6 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fesexo.cli import app
+from fesexo.protocol import load_protocol
 
 pytestmark = pytest.mark.slow
 
@@ -140,3 +141,32 @@ def test_a_session_file_of_another_subject_is_refused(tmp_path: Path) -> None:
     result = runner.invoke(app, ["calibrate", "--subject", "S25", "--sessions", str(tmp_path), "--yes"])
     assert result.exit_code == 2
     assert "belongs to subject 'S24'" in result.output
+
+
+def test_a_muscle_with_no_measurable_torque_ends_the_wizard_with_one_line_and_keeps_gravity(
+    tmp_path: Path,
+) -> None:
+    """A subject whose muscle gives no measurable torque up to the comfort limit (here: a protocol that
+    asks for 2 N·m before a response counts) stops the wizard with exit 5 and one line saying what to
+    change; the gravity step is in the file, and the wizard resumes at the recruitment step."""
+    protocol = load_protocol().derive(
+        {"rig.body.effects": [], "calibration.recruitment.measurable_torque_nm": 2.0}
+    )
+    protocol_file = protocol.save(tmp_path / "strict.toml")
+    sessions = tmp_path / "sessions"
+    args = [
+        "calibrate",
+        "--subject",
+        "S24",
+        "--sessions",
+        str(sessions),
+        "--yes",
+        "--protocol",
+        str(protocol_file),
+    ]
+    failed = CliRunner().invoke(app, args)
+    assert failed.exit_code == 5, failed.output
+    lines = [line for line in failed.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "no measurable" in lines[0] and "rig.stimulator.current_ma" in lines[0], lines
+    with h5py.File(sessions / "S24.h5", "r") as f:
+        assert "calibration/gravity" in f and "calibration/recruitment" not in f

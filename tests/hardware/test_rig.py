@@ -80,7 +80,7 @@ def test_exo_driver_commands_torque_and_reads_the_joint(bench: Bench) -> None:
     _hold(bench, 1500)
     st = bench.devices.exo.last
     assert st is not None
-    assert st.theta_rad == pytest.approx(bench.rig.body.link_theta_rad, abs=1e-3)  # what the encoder sees
+    assert st.theta_rad == pytest.approx(bench.rig.body.encoder_theta_rad, abs=1e-3)  # the rotor side
     assert st.theta_rad == pytest.approx(-0.6, abs=0.03)
     assert bench.rig.body.time_s == pytest.approx(1.5, abs=1e-6)  # lockstep: one period per exchange
 
@@ -99,7 +99,7 @@ def test_a_plain_python_can_virtual_bus_on_the_rig_channel_drives_the_motor(prot
             assert reply is not None and reply.arbitration_id == 0 and reply.is_rx
             state = cubemars.decode_reply(bytes(reply.data), cubemars.model(protocol.rig.exo.motor_model))
             assert state.motor_id == motor_id
-            assert state.position_rad == pytest.approx(rig.body.link_theta_rad, abs=1e-3)
+            assert state.position_rad == pytest.approx(rig.body.encoder_theta_rad, abs=1e-3)
         finally:
             bus.shutdown()
 

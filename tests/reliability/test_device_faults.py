@@ -38,6 +38,7 @@ from fesexo.trial.trajectory import load_trajectory
 from fesexo.workflow import trials as trials_workflow
 from fesexo.workflow.rig import connected_rig
 from tests.conftest import SUBJECTS
+from tests.hardware.test_rig import stops_within_its_latency
 
 pytestmark = pytest.mark.slow
 
@@ -128,7 +129,7 @@ def test_each_device_fault_reaches_the_safe_state_and_the_rig_can_be_rearmed(
             for _ in range(1300):
                 sup.exo.command_torque(0.0)  # the driver itself, below the tripped supervisor
             sim.stimulator.poll()
-        assert not sim.outputs.delivering()
+        assert stops_within_its_latency(sim)
         assert sup.tripped and not sup.armed
         assert any(e.kind == kind for e in sup.events), [(e.kind, e.detail) for e in sup.events]
         # the partial trial is kept, marked aborted, and ends soon after the fault
@@ -198,7 +199,7 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
     assert len(lines) == 1 and lines[0].startswith("error:") and "fix:" in lines[0], failed.stderr
     assert not rigs[-1].motor.enabled
     hung = fault == "stimulator falls silent"  # only its own watchdog can stop it (tested above)
-    assert hung or not rigs[-1].outputs.delivering()
+    assert hung or stops_within_its_latency(rigs[-1])
     with h5py.File(path, "r") as f:  # plain h5py: what any reader sees
         trial = f["trials/01"]
         assert trial.attrs["status"] == "aborted" and trial.attrs["condition"] == condition
@@ -241,7 +242,7 @@ def test_a_controller_returning_nan_stops_the_rig(
     )
     try:
         assert any(e.kind == "nan" for e in sup.events)
-        assert not sim.motor.enabled and not sim.outputs.delivering()
+        assert not sim.motor.enabled and stops_within_its_latency(sim)
         assert len(stop.trial.t) == 4321  # type: ignore[attr-defined]  # stopped at the first NaN
     finally:
         cm.__exit__(None, None, None)
@@ -265,7 +266,7 @@ def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
         rig = ArmedRig(protocol, sup, paced=True)
         with pytest.raises(SafetyStop, match="deadline") as caught:
             run_trial(protocol, sup, rig.loop, "pd", model, trajectory)
-        assert not sim.motor.enabled and not sim.outputs.delivering()
+        assert not sim.motor.enabled and stops_within_its_latency(sim)
         trial = caught.value.trial  # type: ignore[attr-defined]
         budget = protocol.safety.deadline_miss_budget
         assert trial.status == "aborted" and 800 < len(trial.t) <= 800 + budget + 2
@@ -291,7 +292,7 @@ def test_a_stop_between_trials_is_recorded_in_the_session_file(
     command = ["run", "--subject", subject, "--sessions", str(tmp_path), "--trials", "1", "--yes"]
     failed = CliRunner().invoke(app, command)
     assert failed.exit_code == 3, failed.output
-    assert not rigs[-1].motor.enabled and not rigs[-1].outputs.delivering()
+    assert not rigs[-1].motor.enabled and stops_within_its_latency(rigs[-1])
     with h5py.File(path, "r") as f:
         assert len(f.get("trials", {})) == 0
         events = {

@@ -71,12 +71,13 @@ def test_a_lockstep_trial_is_the_same_bit_for_bit_beside_a_cpu_hog(
 
 @pytest.mark.slow
 def test_a_simulated_trial_keeps_the_forearms_true_angle_at_its_samples(
-    protocol: Protocol, calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+    protocol: Protocol, calibrated_ideal: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
 ) -> None:
     """Ideal body: the forearm is the link, so the truth kept at each sample is the drive's reading to
     within what the wire resolves (the MIT frame's 16-bit position, plus the encoder's step), one
     sample shifted it is not; and the report gives the forearm's RMS error beside the encoder's."""
-    source = calibrated[SUBJECTS[1]][1]
+    protocol = protocol.derive({"rig.body.effects": []})
+    source = calibrated_ideal[SUBJECTS[1]][1]
     samples = _one_trial(source, tmp_path / "t", protocol, "pd")
     session = Session.open(tmp_path / "t" / source.name, source.stem)
     (truth,) = session.trial_truth().values()

@@ -15,13 +15,23 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Collection
 from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import expm
 
-from fesexo.dynamics import JointStops, PlantParams, acceleration, rk4_step
-from fesexo.hardware.sim.subject import MuscleTruth, VirtualSubject, subject_seed
+from fesexo.dynamics import (
+    FRICTION_TANH_GAIN,
+    JointStops,
+    PlantParams,
+    acceleration,
+    gravity_torque,
+    rk4_step,
+    stop_torque,
+)
+from fesexo.hardware.sim.subject import FesVariabilityTruth, MuscleTruth, VirtualSubject, subject_seed
+from fesexo.protocol.schema import BODY_EFFECTS
 
 _NOISE_BLOCK = 4096
 
@@ -59,8 +69,10 @@ class MuscleState:
         noise_std: float,
         noise_time_s: float,
         fatigue: bool,
+        variability: FesVariabilityTruth | None = None,
     ) -> None:
         self.truth = truth
+        self._variability = variability
         self.dt_s = dt_s
         self._normals = normals
         self._noisy = noisy
@@ -89,6 +101,7 @@ class MuscleState:
         self._pw_s = -1.0
         self._current_a = -1.0
         self._recruited = 0.0
+        self.potentiation = 0.0  # fractional twitch potentiation (fes_variability)
 
     def recruitment(self, pw_s: float, current_a: float) -> float:
         if pw_s != self._pw_s or current_a != self._current_a:
@@ -96,8 +109,10 @@ class MuscleState:
             self._recruited = self.truth.recruitment(pw_s, current_a) if pw_s > 0 else 0.0
         return self._recruited
 
-    def step(self, pw_s: float, current_a: float) -> None:
-        self._delay.append(self.recruitment(pw_s, current_a))
+    def step(self, pw_s: float, current_a: float, spread: float = 0.0) -> None:
+        """One period; ``spread``: recruitment the antagonist's channel adds by current spread."""
+        recruited = self.recruitment(pw_s, current_a)
+        self._delay.append(min(1.0, recruited + spread) if spread else recruited)
         u = self._delay.popleft()
         a, r = self.activation, self._activation_rate
         self.activation = self._a11 * a + self._a12 * r + self._b1 * u
@@ -111,10 +126,18 @@ class MuscleState:
             )
         if self._noise_std > 0.0:
             self._noise += -self._noise * self._noise_decay + self._noise_gain * self._normals()
+        v = self._variability
+        if v is not None and v.potentiation_max > 0.0:
+            target = v.potentiation_max * min(max(self.activation, 0.0), 1.0)
+            time_s = v.potentiation_rise_s if target > self.potentiation else v.potentiation_decay_s
+            self.potentiation += self.dt_s * (target - self.potentiation) / time_s
 
-    def torque_nm(self, theta_rad: float) -> float:
-        """Signed torque the muscle exerts now at this angle."""
+    def torque_nm(self, theta_rad: float, theta_dot_rad_s: float = 0.0) -> float:
+        """Signed torque the muscle exerts now at this angle (and velocity, with fes_variability)."""
         scale = self.fitness * self.gain * (1.0 + self._noise)
+        v = self._variability
+        if v is not None:
+            scale *= (1.0 + self.potentiation) * v.force_velocity(self.truth.sign * theta_dot_rad_s)
         return self.truth.sign * scale * self.activation * self.truth.max_torque_nm(theta_rad)
 
     def rest(self, duration_s: float) -> None:
@@ -122,10 +145,16 @@ class MuscleState:
         self._delay = deque([0.0] * len(self._delay))
         self.activation = self._activation_rate = 0.0
         self.fitness = 1.0 - (1.0 - self.fitness) * math.exp(-duration_s / self.truth.recovery_time_s)
+        if self._variability is not None:
+            self.potentiation *= math.exp(-duration_s / self._variability.potentiation_decay_s)
 
 
 class Body:
-    """True state of the virtual subject's elbow in the exo, advanced one period at a time."""
+    """True state of the virtual subject's elbow in the exo, advanced one period at a time.
+
+    ``effects`` (docs/virtual-arm.md) add the physics of a real rig to the controllers' own model:
+    compliance, passive_torque, transmission, drive_estimates, fes_variability (stimulator_latency
+    is the stimulator's, not the body's)."""
 
     def __init__(
         self,
@@ -138,11 +167,21 @@ class Body:
         theta0_rad: float | None = None,
         seed: int | None = None,
         compliance: bool = False,
+        effects: Collection[str] = (),
     ) -> None:
+        unknown = set(effects) - set(BODY_EFFECTS)
+        if unknown:
+            raise ValueError(f"unknown body effects {sorted(unknown)}; known: {', '.join(BODY_EFFECTS)}")
+        self.effects = frozenset(effects) | ({"compliance"} if compliance else set())
         self.subject = subject
         self.dt_s = dt_s
         self.plant = subject.plant(stops)
-        self.compliance = compliance
+        self.compliance = "compliance" in self.effects
+        self._passive = subject.passive if "passive_torque" in self.effects else None
+        self._transmission = subject.transmission if "transmission" in self.effects else None
+        self._drive = subject.drive if "drive_estimates" in self.effects else None
+        variability = subject.fes if "fes_variability" in self.effects else None
+        self._spread = variability.spread if variability is not None else None
         # the two sides of a compliant coupling, each in the one plant expression of fesexo.dynamics
         self._link = PlantParams(subject.exo.inertia_kgm2, 0.0, 0.0, subject.exo.friction_kinetic_nm,
                                  subject.exo.friction_viscous_nms, stops)  # fmt: skip
@@ -160,24 +199,53 @@ class Body:
         )
         self._rng = np.random.default_rng(seq.spawn(1)[0])
         self._normals = _Normals(self._rng)
+        self._trial_cv = subject.recruitment_drift if variability is None else variability.trial_cv
+        noise_std = subject.torque_noise if variability is None else variability.pulse_cv
+        noise_time_s = subject.torque_noise_time_s if variability is None else variability.pulse_noise_time_s
         self.muscles = {
             name: MuscleState(
-                truth, dt_s, self._normals, noise, subject.torque_noise, subject.torque_noise_time_s, fatigue
+                truth, dt_s, self._normals, noise, noise_std, noise_time_s, fatigue, variability
             )
             for name, truth in subject.muscles.items()
         }
         self.time_s = 0.0
         self.theta_rad = subject.theta_rest_rad if theta0_rad is None else theta0_rad  # the forearm
         self.theta_dot_rad_s = 0.0
-        self.link_theta_rad = self.theta_rad  # the exo's link, where the encoder is
+        self.link_theta_rad = self.theta_rad  # the exo's link
         self.link_theta_dot_rad_s = 0.0
-        self.tau_exo_nm = 0.0
+        self.tau_exo_nm = 0.0  # the torque the drive reports (its current times the datasheet constant)
+        self.tau_motor_nm = 0.0  # the torque its motor delivered
+        self.gap_rad = 0.0  # transmission: the rotor's position in the backlash, relative to the link
+        self._gap_rate_rad_s = 0.0
+        self.stuck = False  # transmission: the link is held by static friction this period
+        q = subject.exo.encoder_resolution_rad
+        self._velocity_window: deque[float] = deque(
+            [round(self.encoder_theta_rad / q) * q]
+            * ((self._drive.velocity_window_steps + 1) if self._drive else 1)
+        )
         self._recording: tuple[list[float], list[float]] | None = None  # (time, forearm angle) after steps
+
+    @property
+    def encoder_theta_rad(self) -> float:
+        """Where the drive's encoder is: the rotor side, the link plus the backlash gap."""
+        return self.link_theta_rad + self.gap_rad
+
+    @property
+    def encoder_theta_dot_rad_s(self) -> float:
+        return self.link_theta_dot_rad_s + self._gap_rate_rad_s
+
+    def drive_velocity_rad_s(self) -> float:
+        """The velocity the drive knows: with drive_estimates its encoder's differences averaged over
+        its window (quantized, delayed by half the window), else the rotor's true velocity."""
+        if self._drive is None:
+            return self.encoder_theta_dot_rad_s
+        window = self._velocity_window
+        return (window[-1] - window[0]) / ((len(window) - 1) * self.dt_s)
 
     def fes_torque_nm(self) -> float:
         """Sum of the muscles' torques now (true, not measured)."""
-        theta = self.theta_rad
-        return sum(m.torque_nm(theta) for m in self.muscles.values())
+        theta, theta_dot = self.theta_rad, self.theta_dot_rad_s
+        return sum(m.torque_nm(theta, theta_dot) for m in self.muscles.values())
 
     def step(
         self,
@@ -187,26 +255,85 @@ class Body:
         current_biceps_a: float = 0.0,
         current_triceps_a: float = 0.0,
     ) -> tuple[float, float]:
-        """Advance one period with these device outputs held; returns the true (θ, θ̇)."""
+        """Advance one period with these device outputs held; returns the true (θ, θ̇) of the forearm."""
         limit = self.torque_limit_nm
         tau = min(max(tau_exo_nm, -limit), limit)
         self.tau_exo_nm = tau
+        if self._drive is not None:
+            tau = self._drive.delivered_nm(tau, self.encoder_theta_rad)
+        self.tau_motor_nm = tau
         bi, tri = self.muscles["biceps"], self.muscles["triceps"]
-        bi.step(pw_biceps_s, current_biceps_a)
-        tri.step(pw_triceps_s, current_triceps_a)
-        tau_fes = bi.torque_nm(self.theta_rad) + tri.torque_nm(self.theta_rad)
+        if self._spread is None:
+            bi.step(pw_biceps_s, current_biceps_a)
+            tri.step(pw_triceps_s, current_triceps_a)
+        else:  # current spread: each channel also recruits a share of its antagonist
+            from_bi = self._spread["biceps"] * bi.recruitment(pw_biceps_s, current_biceps_a)
+            from_tri = self._spread["triceps"] * tri.recruitment(pw_triceps_s, current_triceps_a)
+            bi.step(pw_biceps_s, current_biceps_a, from_tri)
+            tri.step(pw_triceps_s, current_triceps_a, from_bi)
+        theta, theta_dot = self.theta_rad, self.theta_dot_rad_s
+        tau_arm = bi.torque_nm(theta, theta_dot) + tri.torque_nm(theta, theta_dot)
+        if self._passive is not None:
+            tau_arm += self._passive.torque_nm(theta, theta_dot)
+        if self._transmission is not None:
+            tau = self._through_gear(tau)
         if self.compliance:
-            self._coupled_step(tau, tau_fes)
+            self._coupled_step(tau, tau_arm)
         else:
-            self.theta_rad, self.theta_dot_rad_s = rk4_step(
-                self.theta_rad, self.theta_dot_rad_s, tau, tau_fes, self.plant, self.dt_s
-            )
-            self.link_theta_rad, self.link_theta_dot_rad_s = self.theta_rad, self.theta_dot_rad_s
+            self._rigid_step(tau, tau_arm)
         self.time_s += self.dt_s
+        if self._drive is not None:
+            q = self.subject.exo.encoder_resolution_rad
+            self._velocity_window.append(round(self.encoder_theta_rad / q) * q)
+            self._velocity_window.popleft()
         if self._recording is not None:
             self._recording[0].append(self.time_s)
             self._recording[1].append(self.theta_rad)
         return self.theta_rad, self.theta_dot_rad_s
+
+    def _through_gear(self, tau_motor_nm: float) -> float:
+        """Transmission: the torque that reaches the link through the backlash and the load-dependent
+        friction. In contact on the side the motor pushes toward, all of it; inside the gap none,
+        while the rotor crosses it on its own inertia."""
+        t = self._transmission
+        assert t is not None
+        half = 0.5 * t.backlash_rad
+        g = self.gap_rad
+        side = 1.0 if g >= half else -1.0 if g <= -half else 0.0
+        if side != 0.0 and tau_motor_nm * side >= 0.0:
+            self._gap_rate_rad_s = 0.0
+        else:  # free in the gap
+            rate = self._gap_rate_rad_s + tau_motor_nm / t.rotor_inertia_kgm2 * self.dt_s
+            g += rate * self.dt_s
+            if abs(g) >= half:  # it closes within this period: contact from here on
+                g, rate = math.copysign(half, g), 0.0
+            self.gap_rad, self._gap_rate_rad_s = g, rate
+            if abs(g) < half:
+                return 0.0
+        w = self.link_theta_dot_rad_s
+        return tau_motor_nm - t.load_friction_fraction * abs(tau_motor_nm) * math.tanh(FRICTION_TANH_GAIN * w)
+
+    def _sticks(self, theta_dot_before: float, theta_dot_after: float, net_torque_nm: float) -> bool:
+        """Transmission: the link's velocity reached or crossed zero this period and the torque on it
+        (friction aside) is below the static friction: it sticks (Karnopp's model)."""
+        t = self._transmission
+        if t is None:
+            return False
+        stopping = theta_dot_before == 0.0 or theta_dot_before * theta_dot_after <= 0.0
+        return stopping and abs(net_torque_nm) <= t.breakaway_ratio * self.subject.exo.friction_kinetic_nm
+
+    def _rigid_step(self, tau_motor_nm: float, tau_arm_nm: float) -> None:
+        theta, theta_dot = self.theta_rad, self.theta_dot_rad_s
+        new_theta, new_theta_dot = rk4_step(theta, theta_dot, tau_motor_nm, tau_arm_nm, self.plant, self.dt_s)
+        if self._transmission is not None:
+            net = tau_motor_nm + tau_arm_nm + gravity_torque(theta, self.plant)
+            if self.plant.stops is not None:
+                net += stop_torque(theta, 0.0, self.plant.stops)
+            self.stuck = self._sticks(theta_dot, new_theta_dot, net)
+            if self.stuck:
+                new_theta, new_theta_dot = theta, 0.0
+        self.theta_rad, self.theta_dot_rad_s = new_theta, new_theta_dot
+        self.link_theta_rad, self.link_theta_dot_rad_s = new_theta, new_theta_dot
 
     def start_recording(self) -> float:
         """Keep the forearm's true angle after every step from now on; the time recording starts."""
@@ -219,18 +346,20 @@ class Body:
         self._recording = None
         return np.array(times), np.array(angles)
 
-    def _coupled_step(self, tau_motor_nm: float, tau_fes_nm: float) -> None:
-        """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held)."""
+    def _coupled_step(self, tau_motor_nm: float, tau_arm_nm: float) -> None:
+        """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held); a link
+        held by static friction stays put while the forearm moves on the cuff."""
         k, c, link, arm, dt = self._k_nm_per_rad, self._c_nms, self._link, self._arm, self.dt_s
+        q, w, a, v = self.link_theta_rad, self.link_theta_dot_rad_s, self.theta_rad, self.theta_dot_rad_s
+        held = self.stuck and self._transmission is not None
 
         def rates(q: float, w: float, a: float, v: float) -> tuple[float, float]:
             cuff = k * (q - a) + c * (w - v)  # what the cuff passes from the link to the forearm
             return (
-                acceleration(q, w, tau_motor_nm, -cuff, link),
-                acceleration(a, v, cuff, tau_fes_nm, arm),
+                0.0 if held else acceleration(q, w, tau_motor_nm, -cuff, link),
+                acceleration(a, v, cuff, tau_arm_nm, arm),
             )
 
-        q, w, a, v = self.link_theta_rad, self.link_theta_dot_rad_s, self.theta_rad, self.theta_dot_rad_s
         h = 0.5 * dt
         dw1, dv1 = rates(q, w, a, v)
         q2, w2, a2, v2 = q + h * w, w + h * dw1, a + h * v, v + h * dv1
@@ -239,35 +368,46 @@ class Body:
         dw3, dv3 = rates(q3, w3, a3, v3)
         q4, w4, a4, v4 = q + dt * w3, w + dt * dw3, a + dt * v3, v + dt * dv3
         dw4, dv4 = rates(q4, w4, a4, v4)
-        self.link_theta_rad = q + dt / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)
-        self.link_theta_dot_rad_s = w + dt / 6.0 * (dw1 + 2.0 * dw2 + 2.0 * dw3 + dw4)
+        new_q = q + dt / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+        new_w = w + dt / 6.0 * (dw1 + 2.0 * dw2 + 2.0 * dw3 + dw4)
         self.theta_rad = a + dt / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
         self.theta_dot_rad_s = v + dt / 6.0 * (dv1 + 2.0 * dv2 + 2.0 * dv3 + dv4)
+        if self._transmission is not None:
+            net = tau_motor_nm - (k * (q - a) + c * (w - v))
+            if link.stops is not None:
+                net += stop_torque(q, 0.0, link.stops)
+            self.stuck = self._sticks(w, new_w, net)
+            if self.stuck:
+                new_q, new_w = q, 0.0
+        self.link_theta_rad, self.link_theta_dot_rad_s = new_q, new_w
 
     def sense(self) -> SensorReading:
-        """The exo's sensor readings now: encoder-quantized angle, noisy velocity and torque."""
+        """The drive's readings now: its encoder's quantized angle (rotor side), its velocity (the true
+        one plus noise, or with drive_estimates its own estimate) and its torque (the current it drove
+        times the datasheet constant, plus noise)."""
         exo = self.subject.exo
         q = exo.encoder_resolution_rad
-        theta = round(self.link_theta_rad / q) * q
+        theta = round(self.encoder_theta_rad / q) * q
+        velocity = self.drive_velocity_rad_s()
         if not self.noise:
-            return SensorReading(theta, self.link_theta_dot_rad_s, self.tau_exo_nm)
+            return SensorReading(theta, velocity, self.tau_exo_nm)
         return SensorReading(
             theta,
-            self.link_theta_dot_rad_s + exo.velocity_noise_rad_s * self._normals(),
+            velocity + (0.0 if self._drive is not None else exo.velocity_noise_rad_s * self._normals()),
             self.tau_exo_nm + exo.torque_noise_nm * self._normals(),
         )
 
     def start_trial(self) -> None:
         """A new trial: the recruitment gain drifts by a few percent (FES is the uncertain source)."""
         for m in self.muscles.values():
-            m.gain = 1.0 + (
-                self.subject.recruitment_drift * float(self._rng.standard_normal()) if self.noise else 0.0
-            )
+            m.gain = 1.0 + (self._trial_cv * float(self._rng.standard_normal()) if self.noise else 0.0)
 
     def rest(self, duration_s: float, advance_time: bool = True) -> None:
         """The subject rests without stimulation (the exo holds the arm still)."""
         for m in self.muscles.values():
             m.rest(duration_s)
-        self.theta_dot_rad_s = self.link_theta_dot_rad_s = 0.0
+        self.theta_dot_rad_s = self.link_theta_dot_rad_s = self._gap_rate_rad_s = 0.0
+        if self._drive is not None:  # at rest the drive's estimate settles to zero
+            self._velocity_window = deque([self._velocity_window[-1]] * len(self._velocity_window))
         if advance_time:
             self.time_s += duration_s

@@ -99,10 +99,10 @@ class SimulatedMotorNode:
         if not self.enabled or b.time_s - self.last_command_s > COMMAND_TIMEOUT_S:
             return 0.0
         sp = self.setpoint
-        theta = b.link_theta_rad - self.zero_offset_rad
+        theta = b.encoder_theta_rad - self.zero_offset_rad  # the drive's own encoder and estimate
         tau = (
             sp.kp * (sp.position_rad - theta)
-            + sp.kd * (sp.velocity_rad_s - b.link_theta_dot_rad_s)
+            + sp.kd * (sp.velocity_rad_s - b.drive_velocity_rad_s())
             + sp.torque_nm
         )
         limit = self.model.torque_limit_nm  # the motor delivers no more
@@ -165,7 +165,7 @@ class SimulatedMotorNode:
                 self.enabled = False
                 self.setpoint = MotorCommand()
             elif frame is Special.ZERO:
-                self.zero_offset_rad = self.body.link_theta_rad
+                self.zero_offset_rad = self.body.encoder_theta_rad
             elif isinstance(frame, MotorCommand):
                 self.setpoint = frame
                 self.last_command_s = self.body.time_s

@@ -27,7 +27,7 @@ from fesexo.errors import ConfigError
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
 from fesexo.hardware.sim.stimulator import PtyDevice, SimulatedRehaStim2, SimulatedUECU, StimulationOutputs
-from fesexo.hardware.sim.subject import VirtualSubject, draw_subject, subject_seed
+from fesexo.hardware.sim.subject import VirtualSubject, subject_seed, virtual_subject
 from fesexo.hardware.sim.wire import register_channel, unregister_channel
 from fesexo.protocol import Protocol
 
@@ -52,7 +52,8 @@ class SimulatedRig:
             raise ConfigError(f"unknown clock {clock!r}", hint=f"use one of {', '.join(CLOCKS)}")
         self.protocol = protocol
         self.clock_mode = clock
-        self.subject: VirtualSubject = draw_subject(subject_id, protocol.rig.cohort_seed)
+        effects = protocol.rig.body.effects
+        self.subject: VirtualSubject = virtual_subject(subject_id, protocol.rig.cohort_seed, effects)
         s = protocol.safety
         self.body = Body(
             self.subject,
@@ -61,7 +62,7 @@ class SimulatedRig:
             torque_limit_nm=MOTOR_MODELS[protocol.rig.exo.motor_model].torque_limit_nm,
             noise=noise,
             theta0_rad=theta0_rad,
-            compliance="compliance" in protocol.rig.body.effects,
+            effects=[e for e in effects if e != "stimulator_latency"],  # that one is the stimulator's
         )
         # a channel of its own, so several rigs in one process never hear each other
         self.can_channel = f"{protocol.rig.exo.channel}-{os.getpid()}-{next(_rig_numbers)}"

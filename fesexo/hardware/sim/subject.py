@@ -9,15 +9,21 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Collection
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
+from scipy.optimize import brentq
 
 from fesexo.dynamics import PlantParams, arm_inertia_kgm2
 
 MUSCLE_SIGN = {"biceps": 1.0, "triceps": -1.0}  # biceps flexes (+), triceps extends (−)
 GRAVITY_MPS2 = 9.81
+# the elbow's anatomical ends in fesexo's angle (0 at a right angle, flexion +): full extension is an
+# elbow angle of 0°, full flexion about 145°
+FULL_EXTENSION_RAD = math.radians(-90.0)
+FULL_FLEXION_RAD = math.radians(55.0)
 
 
 @dataclass(frozen=True)
@@ -102,6 +108,113 @@ class InterfaceTruth:
 
 
 @dataclass(frozen=True)
+class PassiveJointTruth:
+    """The elbow's own passive torque (ligaments, capsule, stretched muscles): an elastic part that
+    rises steeply toward each end of the range of motion, and a viscous part (effect passive_torque).
+
+    The double-exponential form is that of the passive joint moments of Winters & Stark (IEEE TBME
+    32:826, 1985) and Riener & Edrich (J Biomech 32:539, 1999); the elbow's passive moment was measured
+    by Hayes & Hatze (Eur J Appl Physiol 37:265, 1977) and Engin & Chen (J Biomech Eng 109:318, 1987).
+    The ranges drawn here (1–3 N·m at the ends, decaying over 8–15°, 0.05–0.15 N·m·s/rad) are assumed
+    at the order of those measurements, not taken from one table (docs/virtual-arm.md)."""
+
+    extension_torque_nm: float  # pushes toward flexion at full extension
+    flexion_torque_nm: float  # pushes toward extension at full flexion
+    decay_rad: float
+    viscous_nms: float
+
+    def torque_nm(self, theta_rad: float, theta_dot_rad_s: float) -> float:
+        """Signed passive torque at this angle and velocity (flexion +)."""
+        d = self.decay_rad
+        return (
+            self.extension_torque_nm * math.exp(-(theta_rad - FULL_EXTENSION_RAD) / d)
+            - self.flexion_torque_nm * math.exp(-(FULL_FLEXION_RAD - theta_rad) / d)
+            - self.viscous_nms * theta_dot_rad_s
+        )
+
+
+@dataclass(frozen=True)
+class TransmissionTruth:
+    """The exo's gearbox beyond its Coulomb and viscous friction (effect transmission): static friction
+    above the Coulomb level (the link sticks until the torque on it exceeds it), friction rising with
+    the load it carries, and backlash between the rotor (where the encoder is) and the link.
+
+    Load-dependent friction: Neurobionics Lab's identification of an AK80-9 against a torque cell
+    (TMotorCANControl, derive_torque_constants.py: 0.071 N·m per A of q-axis current at a torque
+    constant of 1.31 N·m/A, i.e. 5.4 % of the motor torque, beside 0.30 N·m Coulomb friction); 3–6 %
+    here. The breakaway ratio (1.2–1.5 × Coulomb), the backlash (0.1–0.3°) and the rotor's reflected
+    inertia (0.002–0.005 kg·m²) are assumed: no manufacturer figure for the AK80-6 was found."""
+
+    breakaway_ratio: float  # static friction over the Coulomb friction
+    load_friction_fraction: float  # friction per N·m of motor torque
+    backlash_rad: float  # full play between the rotor side and the link
+    rotor_inertia_kgm2: float  # the rotor and first gear stage, reflected to the output
+
+
+@dataclass(frozen=True)
+class DriveTruth:
+    """What the drive reports and delivers (effect drive_estimates): its velocity is the difference
+    of its encoder's readings averaged over a window, its torque the current times the datasheet's
+    torque constant, while the motor delivers the true constant's torque with a ripple.
+
+    Torque ratio (delivered over reported): Neurobionics Lab measured 0.63 on an AK80-9 against a
+    torque cell (TMotorCANControl, mit_can.py, a_hat's torque-constant multiplier); 0.6–1.0 here. The
+    ripple (1–3 % of the torque plus 0.005–0.02 N·m cogging, 126 periods a turn: 21 pole pairs × 6)
+    and the velocity window (2–10 ms) are assumed: the AK manual documents neither."""
+
+    torque_ratio: float
+    ripple_fraction: float
+    cogging_nm: float
+    ripple_phase_rad: float
+    velocity_window_steps: int  # control periods the velocity estimate averages over
+
+    RIPPLE_PERIODS_PER_TURN = 126  # AK80-6: 21 pole pairs behind a 6:1 gear
+
+    def delivered_nm(self, commanded_nm: float, rotor_theta_rad: float) -> float:
+        """Torque the motor delivers for a commanded (reported) torque at this rotor angle."""
+        ripple = (self.ripple_fraction * abs(commanded_nm) + self.cogging_nm) * math.sin(
+            self.RIPPLE_PERIODS_PER_TURN * rotor_theta_rad + self.ripple_phase_rad
+        )
+        return self.torque_ratio * commanded_nm + ripple
+
+
+@dataclass(frozen=True)
+class FesVariabilityTruth:
+    """How surface FES really behaves beyond the calibrated curve (effect fes_variability).
+
+    Trial-to-trial variation of the evoked torque 5–10 % (coefficient of variation) and fast
+    pulse-to-pulse variation 3–8 % (evoked-twitch test–retest ICC 0.80–0.95, Jenkins et al., Clin
+    Physiol Funct Imaging 34:434, 2014; the CVs assumed at that level); a comfort limit at 60–90 % of
+    full recruitment for about 30 % of subjects per muscle (assumed); current spread recruiting 0–10 %
+    of the antagonist (assumed); Hill's force–velocity relation (Hill 1938; curvature a/F0 0.2–0.3,
+    elbow maximum shortening velocity 10–15 rad/s, near Wilkie's elbow-flexor measurements, J Physiol
+    110:249, 1950) with lengthening torque saturating at 1.5 × isometric (Katz 1939); post-activation
+    potentiation up to 5–20 % (rising over 5–15 s of activity, decaying over 1–3 min; assumed at the
+    level reviewed by Hodgson et al., Sports Med 35:585, 2005). The torque–angle curve and fatigue are
+    in every body."""
+
+    trial_cv: float
+    pulse_cv: float
+    pulse_noise_time_s: float
+    comfort_fraction: dict[str, float]  # recruitment at the comfort limit (1: full recruitment)
+    spread: dict[str, float]  # share of this muscle's channel's recruitment reaching the antagonist
+    max_shortening_rad_s: float
+    hill_curvature: float
+    potentiation_max: float
+    potentiation_rise_s: float
+    potentiation_decay_s: float
+
+    def force_velocity(self, shortening_rad_s: float) -> float:
+        """Torque over isometric at this shortening velocity (negative: lengthening)."""
+        v_max, k = self.max_shortening_rad_s, self.hill_curvature
+        if shortening_rad_s >= 0.0:
+            v = min(shortening_rad_s, v_max)
+            return (1.0 - v / v_max) / (1.0 + v / (k * v_max))
+        w = -shortening_rad_s
+        return 1.0 + 0.5 * w / (w + k * v_max)
+
+
+@dataclass(frozen=True)
 class VirtualSubject:
     """True parameters of one virtual subject and its exoskeleton (hidden from calibration)."""
 
@@ -119,6 +232,10 @@ class VirtualSubject:
     torque_noise: float  # std of the slow multiplicative noise on muscle torque (fraction)
     torque_noise_time_s: float
     interface: InterfaceTruth  # cuff, straps and soft tissue between the exo's link and the forearm
+    passive: PassiveJointTruth
+    transmission: TransmissionTruth
+    drive: DriveTruth
+    fes: FesVariabilityTruth
 
     @property
     def muscles(self) -> dict[str, MuscleTruth]:
@@ -209,6 +326,24 @@ def draw_subject(subject_id: str, cohort_seed: int = 2026) -> VirtualSubject:
     biceps, triceps = _muscle("biceps", rng), _muscle("triceps", rng)
     # drawn after everything else, so the parameters above stay those earlier versions drew
     interface = InterfaceTruth(u(2.1e3, 4.5e3), forearm_length_m * u(0.55, 0.75), u(0.2, 0.4))
+    passive = PassiveJointTruth(u(1.0, 3.0), u(1.0, 3.0), math.radians(u(8.0, 15.0)), u(0.05, 0.15))
+    transmission = TransmissionTruth(u(1.2, 1.5), u(0.03, 0.06), math.radians(u(0.1, 0.3)), u(0.002, 0.005))
+    drive = DriveTruth(
+        u(0.6, 1.0), u(0.01, 0.03), u(0.005, 0.02), u(0.0, 2.0 * math.pi), int(rng.integers(2, 11))
+    )
+    comfort = {m: (u(0.6, 0.9) if u() < 0.3 else 1.0) for m in MUSCLE_SIGN}
+    fes = FesVariabilityTruth(
+        trial_cv=u(0.05, 0.10),
+        pulse_cv=u(0.03, 0.08),
+        pulse_noise_time_s=0.025,  # about one pulse period at 40 Hz
+        comfort_fraction=comfort,
+        spread={m: u(0.0, 0.10) for m in MUSCLE_SIGN},
+        max_shortening_rad_s=u(10.0, 15.0),
+        hill_curvature=u(0.2, 0.3),
+        potentiation_max=u(0.05, 0.20),
+        potentiation_rise_s=u(5.0, 15.0),
+        potentiation_decay_s=u(60.0, 180.0),
+    )
     return VirtualSubject(
         subject_id=subject_id,
         cohort_seed=cohort_seed,
@@ -224,4 +359,27 @@ def draw_subject(subject_id: str, cohort_seed: int = 2026) -> VirtualSubject:
         torque_noise=0.02,
         torque_noise_time_s=0.3,
         interface=interface,
+        passive=passive,
+        transmission=transmission,
+        drive=drive,
+        fes=fes,
     )
+
+
+def virtual_subject(subject_id: str, cohort_seed: int, effects: Collection[str] = ()) -> VirtualSubject:
+    """The subject as the simulated body with these effects presents it: with fes_variability a
+    subject whose comfort limit lies below full recruitment has it there (what calibration must find)."""
+    subject = draw_subject(subject_id, cohort_seed)
+    if "fes_variability" not in effects:
+        return subject
+    muscles = {}
+    for name, m in subject.muscles.items():
+        fraction = subject.fes.comfort_fraction[name]
+        if fraction < 1.0:
+            full_s = m.pw_threshold_s + m.pw_saturation_span_s
+            limit_s = float(
+                brentq(lambda pw, m=m, f=fraction: m.recruitment(pw) - f, m.pw_threshold_s, full_s)
+            )
+            m = replace(m, comfort_pw_s=min(m.comfort_pw_s, limit_s))
+        muscles[name] = m
+    return replace(subject, biceps=muscles["biceps"], triceps=muscles["triceps"])
