@@ -129,7 +129,7 @@ def test_killed_between_and_during_trials_it_resumes(
     # SIGINT in the middle of a trial: safe state, exit 130, the partial trial kept as aborted
     proc = _start(subject, sessions)
     _wait_for(proc, f"trial {len(done) + 1}/20 (")  # the live view's first line: the trial has begun
-    time.sleep(0.3)  # a lockstep trial takes 0.8-2 s of wall time here
+    time.sleep(0.5)  # past the trial's set-up (0.3 s was too short on a loaded machine); a trial takes 1-3 s
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=60)
     assert proc.returncode == 130

@@ -85,14 +85,16 @@ def test_with_fes_the_exoskeleton_works_less(trials: dict[str, dict[str, TrialDa
 
 def test_ipopt_and_the_default_solver_track_alike(
     protocol: Protocol,
-    calibrated: dict[str, tuple[dict[str, Any], Path]],
+    calibrated_ideal: dict[str, tuple[dict[str, Any], Path]],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     subject = SUBJECTS[0]
-    # the host's measured solve times decide when results act (the lockstep model would hide them)
-    protocol = protocol.derive({"control.mpc_latency.model": "measured"})
+    # the host's measured solve times decide when results act (the lockstep model would hide them);
+    # the ideal body: the solvers are compared on the plant they both model (on the realistic one the
+    # linearized QP and the NLP part further, see the closing note of issue #16)
+    protocol = protocol.derive({"control.mpc_latency.model": "measured", "rig.body.effects": []})
     ipopt = protocol.derive({"control.mpc.solver": "ipopt"})
-    path = calibrated[subject][1]
+    path = calibrated_ideal[subject][1]
 
     def both() -> tuple[TrialData, TrialData]:  # each on a fresh rig: the same subject state
         return tuple(run_conditions(p, subject, path, ("mpc-fes",))["mpc-fes"] for p in (protocol, ipopt))  # type: ignore[return-value]
