@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from fesexo.cli.ui import SIGNALS_SEEN, CtrlC, console, guarded, raise_if_signalled
@@ -84,6 +85,40 @@ def check(
         table.add_row(f"stimulator ch {st.channels[muscle]} ({muscle})", pulses.get(muscle, "no pulse sent"))
     table.add_row("released", "stimulation stopped, torque zero, motor mode exited")
     console.print(table)
+
+
+@app.command("list")
+@guarded
+def list_devices() -> None:
+    """Show the CAN interfaces python-can detects and the serial ports pyserial lists, with the
+    protocol keys that choose them and what to fix first (a USB serial latency timer above 1 ms)."""
+    from fesexo.hardware import discover  # python-can's backend probing is only wanted here
+
+    channels, ports = discover.can_channels(), discover.serial_ports()
+    can_table = Table(title="CAN interfaces (python-can)", header_style="bold")
+    for column in ("interface", "channel", "set in the protocol"):
+        can_table.add_column(column)
+    for c in channels:
+        can_table.add_row(c.interface, c.channel, escape(c.protocol_keys))
+    console.print(can_table)
+    if not channels:
+        console.print(
+            "no CAN adapter found: plug one in; on Linux bring a SocketCAN one up with "
+            "[bold]sudo ip link set can0 up type can bitrate 1000000[/]"
+        )
+    port_table = Table(title="serial ports (pyserial)", header_style="bold")
+    for column in ("port", "description", "hardware id", "set in the protocol", "check"):
+        port_table.add_column(column)
+    for p in ports:
+        check = f"latency timer {p.latency_timer_ms} ms: lower it" if p.latency_fix else "ok"
+        port_table.add_row(p.device, p.description, p.hwid, escape(p.protocol_keys), check)
+    console.print(port_table)
+    for p in ports:
+        if p.latency_fix:
+            console.print(f"{p.device}: {escape(p.latency_fix)}", soft_wrap=True)
+    if not ports:
+        console.print("no serial port found: plug in the stimulator's USB serial adapter")
+    console.print(escape('then set [rig] kind = "hardware" and run fesexo rig check --protocol FILE'))
 
 
 @app.command("serve")

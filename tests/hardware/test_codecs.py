@@ -244,7 +244,7 @@ def _frame_like(seed: int, valid: list[bytes]) -> list[bytes]:
     """Valid frames with random bytes flipped, cut or added: the garbage that gets furthest."""
     rng = random.Random(seed)
     out = []
-    for _ in range(FUZZ_COUNT // 4):
+    for _ in range(FUZZ_COUNT):
         frame = bytearray(rng.choice(valid))
         for _ in range(rng.randint(1, 3)):
             op = rng.random()

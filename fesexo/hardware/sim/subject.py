@@ -116,7 +116,9 @@ class PassiveJointTruth:
     32:826, 1985) and Riener & Edrich (J Biomech 32:539, 1999); the elbow's passive moment was measured
     by Hayes & Hatze (Eur J Appl Physiol 37:265, 1977) and Engin & Chen (J Biomech Eng 109:318, 1987).
     The ranges drawn here (1–3 N·m at the ends, decaying over 8–15°, 0.05–0.15 N·m·s/rad) are assumed
-    at the order of those measurements, not taken from one table (docs/virtual-arm.md)."""
+    at the order of those measurements, not taken from one table (docs/virtual-arm.md). The mid-range
+    stiffness (Wiegner & Watts 1986) is not added: the gravity model's ranges, fitted to real arms'
+    holding torques, already hold it."""
 
     extension_torque_nm: float  # pushes toward flexion at full extension
     flexion_torque_nm: float  # pushes toward extension at full flexion
