@@ -144,7 +144,6 @@ def _truth(
                 "activation": [m.recruitment(pw, c.current_a) / full for pw in grid],
             },
         }
-        angles = _angle_grid()
         out["torque_map"][muscle] = {
             "angle_deg": np.degrees(angles).tolist(),
             "max_torque_nm": [m.sign * m.max_torque_nm(a) * full / torque_ratio for a in angles],

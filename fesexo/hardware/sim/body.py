@@ -214,14 +214,11 @@ class Body:
         self.link_theta_rad = self.theta_rad  # the exo's link
         self.link_theta_dot_rad_s = 0.0
         self.tau_exo_nm = 0.0  # the torque the drive reports (its current times the datasheet constant)
-        self.tau_motor_nm = 0.0  # the torque its motor delivered
         self.gap_rad = 0.0  # transmission: the rotor's position in the backlash, relative to the link
         self._gap_rate_rad_s = 0.0
         self.stuck = False  # transmission: the link is held by static friction this period
-        q = subject.exo.encoder_resolution_rad
         self._velocity_window: deque[float] = deque(
-            [round(self.encoder_theta_rad / q) * q]
-            * ((self._drive.velocity_window_steps + 1) if self._drive else 1)
+            [self._encoder_reading_rad()] * ((self._drive.velocity_window_steps + 1) if self._drive else 1)
         )
         self._recording: tuple[list[float], list[float]] | None = None  # (time, forearm angle) after steps
 
@@ -229,6 +226,11 @@ class Body:
     def encoder_theta_rad(self) -> float:
         """Where the drive's encoder is: the rotor side, the link plus the backlash gap."""
         return self.link_theta_rad + self.gap_rad
+
+    def _encoder_reading_rad(self) -> float:
+        """The encoder's angle as it reads it: quantized to its resolution."""
+        q = self.subject.exo.encoder_resolution_rad
+        return round(self.encoder_theta_rad / q) * q
 
     @property
     def encoder_theta_dot_rad_s(self) -> float:
@@ -261,7 +263,6 @@ class Body:
         self.tau_exo_nm = tau
         if self._drive is not None:
             tau = self._drive.delivered_nm(tau, self.encoder_theta_rad)
-        self.tau_motor_nm = tau
         bi, tri = self.muscles["biceps"], self.muscles["triceps"]
         if self._spread is None:
             bi.step(pw_biceps_s, current_biceps_a)
@@ -283,8 +284,7 @@ class Body:
             self._rigid_step(tau, tau_arm)
         self.time_s += self.dt_s
         if self._drive is not None:
-            q = self.subject.exo.encoder_resolution_rad
-            self._velocity_window.append(round(self.encoder_theta_rad / q) * q)
+            self._velocity_window.append(self._encoder_reading_rad())
             self._velocity_window.popleft()
         if self._recording is not None:
             self._recording[0].append(self.time_s)
@@ -386,8 +386,7 @@ class Body:
         one plus noise, or with drive_estimates its own estimate) and its torque (the current it drove
         times the datasheet constant, plus noise)."""
         exo = self.subject.exo
-        q = exo.encoder_resolution_rad
-        theta = round(self.encoder_theta_rad / q) * q
+        theta = self._encoder_reading_rad()
         velocity = self.drive_velocity_rad_s()
         if not self.noise:
             return SensorReading(theta, velocity, self.tau_exo_nm)
