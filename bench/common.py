@@ -30,6 +30,7 @@ from fesexo.trial.trajectory import load_trajectory
 from fesexo.workflow.calibrate import calibrate
 from fesexo.workflow.operator import Unattended
 from fesexo.workflow.rig import connected_rig
+from fesexo.workflow.zeroing import check_session_zero
 
 BENCH = Path(__file__).resolve().parent
 WORK = BENCH / ".work"  # calibrated sessions reused between runs (gitignored)
@@ -79,7 +80,8 @@ def run_one_trial(
     path = calibrated(load_protocol(protocol.path), subject)
     model = load_subject_model(Session.open(path, subject), protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
-    with connected_rig(protocol, subject, realtime) as (sim, _devices, sup):
+    with connected_rig(protocol, subject, realtime) as (sim, devices, sup):
+        check_session_zero(Session.open(path, subject), protocol, devices, sup, sim, Unattended())
         sup.arm(protocol.stimulation.frequency_hz)
         rig = ArmedRig(protocol, sup, paced=realtime)
         rig.move(model.theta_rest_rad, 2.0)

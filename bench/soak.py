@@ -26,7 +26,9 @@ from fesexo.session.store import Session
 from fesexo.trial.model import load_subject_model
 from fesexo.trial.runner import run_trial
 from fesexo.trial.trajectory import load_trajectory
+from fesexo.workflow.operator import Unattended
 from fesexo.workflow.rig import connected_rig
+from fesexo.workflow.zeroing import check_session_zero
 
 TRIALS = 200
 TIMING_DRIFT_MAX = 1.25
@@ -63,10 +65,12 @@ def soak(protocol: Protocol, subject: str, session: Path, trials: int = TRIALS) 
     model = load_subject_model(Session.open(session, subject), protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
     out = Soak()
-    with connected_rig(protocol, subject) as (sim, _devices, sup):
+    with connected_rig(protocol, subject) as (sim, devices, sup):
         assert sim is not None
+        check_session_zero(Session.open(session, subject), protocol, devices, sup, sim, Unattended())
         sup.arm(protocol.stimulation.frequency_hz)
         rig = ArmedRig(protocol, sup, paced=False)
+        rig.move(model.theta_rest_rad, 2.0)  # from the zero check's reference posture, as fesexo run
         for i in range(trials):
             rig.move(model.theta_rest_rad, 0.3)
             sim.body.start_trial()

@@ -32,6 +32,11 @@ class DeviceError(FesexoError):
     exit_code = 4
 
 
+class JointZeroError(DeviceError):
+    """The drive has no joint zero, or reads off the stored one at the reference posture (it lost
+    its zero at a power-up, or the transmission slipped): the rig refuses to arm."""
+
+
 class ProtocolError(DeviceError):
     """Bytes from a device (or for one) that do not form a valid message of its wire protocol."""
 

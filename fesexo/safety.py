@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from types import FrameType
 
 from fesexo.devices import STIMULATOR_MODELS
-from fesexo.errors import DeviceError, SafetyStop
+from fesexo.errors import DeviceError, JointZeroError, SafetyStop
 from fesexo.hardware.exo_can import JointState
 from fesexo.hardware.interfaces import Devices, JointDrive, Stimulator
 from fesexo.protocol import Protocol, Safety
@@ -27,6 +27,9 @@ from fesexo.protocol import Protocol, Safety
 SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 STALE_VELOCITY_RAD_S = 0.05  # a reading that reports this much motion must change
 STALE_TORQUE_GAP_NM = 0.2  # ... as must one whose torque is this far from the command
+# While the loop only holds the arm beside other work: a period this late trips (half of the 100 ms
+# after which a drive without commands drops its torque, as the simulated AK does)
+HOLDING_LATENESS_MAX_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,7 @@ class Supervisor:
         self._last_reply_s = 0.0  # ... and the bus's receive timestamp of its reply
         self._same_count = 0
         self._last_command_nm = 0.0
+        self.only_holding = False  # see deadline_missed
 
     def set_subject_limits(self, pw_max_s: dict[str, float], current_a: dict[str, float]) -> None:
         """The subject's own ceilings (from calibration) beside the protocol's and the device's: each
@@ -149,6 +153,9 @@ class Supervisor:
         try:
             self.stimulator.configure(self.channels, self.current_a, frequency_hz)
             state = self.exo.enable()
+        except JointZeroError as exc:  # refused: safe state, and the operator is told how to zero
+            self.trip("joint-zero", str(exc))
+            raise
         except DeviceError as exc:
             raise self.trip("device", str(exc)) from exc
         if not self.safety.joint_min_rad <= state.theta_rad <= self.safety.joint_max_rad:
@@ -320,6 +327,12 @@ class Supervisor:
         self.deadline_misses = 0
 
     def deadline_missed(self, late_s: float) -> None:
+        if self.only_holding:
+            # holding the arm beside the workflow's work (ArmedRig.held): no measurement to spoil;
+            # what matters is that the drive hears from the loop well within its command timeout
+            if late_s > HOLDING_LATENESS_MAX_S:
+                raise self.trip("deadline", f"a holding period {late_s * 1e3:.0f} ms late")
+            return
         self.deadline_misses += 1
         if self.deadline_misses > self.safety.deadline_miss_budget:
             raise self.trip(

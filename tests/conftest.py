@@ -71,11 +71,17 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict
     return _calibrate_all(tmp_path_factory.mktemp("sessions"), None)
 
 
+# The ideal body behind a geared, reversed drive (and each subject's own power-up origin): the
+# paper's calibration bounds through it check the joint mapping end to end as well.
+IDEAL_GEARED = {"rig.body.effects": [], "rig.exo.transmission_ratio": 2.5, "rig.exo.direction": -1}
+
+
 @pytest.fixture(scope="session")
 def calibrated_ideal(
     tmp_path_factory: pytest.TempPathFactory, protocol: Protocol
 ) -> dict[str, tuple[dict[str, Any], Path]]:
-    """SUBJECTS calibrated through the ideal body (the controllers' own model plus noise)."""
+    """SUBJECTS calibrated through the ideal body (the controllers' own model plus noise), with a
+    2.5:1 transmission that turns the other way (IDEAL_GEARED)."""
     folder = tmp_path_factory.mktemp("ideal")
-    protocol_file = protocol.derive({"rig.body.effects": []}).save(folder / "ideal.toml")
+    protocol_file = protocol.derive(IDEAL_GEARED).save(folder / "ideal.toml")
     return _calibrate_all(folder / "sessions", protocol_file)

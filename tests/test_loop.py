@@ -23,7 +23,7 @@ pytestmark = [
 @pytest.fixture
 def paced_loop(protocol: Protocol) -> Iterator[ControlLoop]:
     with SimulatedRig(protocol, "S01", clock="realtime") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         sup = supervise(protocol, devices)
         sup.arm(protocol.stimulation.frequency_hz)
         try:

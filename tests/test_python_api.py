@@ -30,7 +30,7 @@ def test_the_readme_python_api_example_runs(tmp_path: Path) -> None:
         run, cwd=tmp_path, capture_output=True, text=True, timeout=900, check=False, env=env
     )
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "['gravity', 'recruitment', 'torque-map'] []" in done.stdout
+    assert "['zero', 'gravity', 'recruitment', 'torque-map'] []" in done.stdout
     assert (tmp_path / "outcomes.pdf").stat().st_size > 1000
     assert (tmp_path / "sessions" / "V01.h5").is_file()
 

@@ -82,7 +82,7 @@ def test_a_current_off_the_device_steps_is_used_rounded_down_and_the_check_says_
 def bench_67(default_text: str, tmp_path: Path) -> Iterator[tuple[SimulatedRig, Supervisor]]:
     protocol = load_protocol(write_protocol(tmp_path, _with_current(default_text, 67.0, 67.0)))
     with SimulatedRig(protocol, "S02") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             # the supervisor is given the unrounded 67 mA, as a caller that bypasses the protocol might
             sup = supervise(protocol, devices, current_a={"biceps": 0.067, "triceps": 0.067})
@@ -111,7 +111,7 @@ def rehastim_rig(
 ) -> Iterator[tuple[Protocol, SimulatedRig, Devices]]:
     protocol = load_protocol()
     with SimulatedRig(protocol, "S03") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             yield protocol, rig, devices
         finally:
@@ -273,7 +273,7 @@ def test_random_requests_never_put_a_value_outside_the_envelope_on_the_uecu_wire
 ) -> None:
     protocol = load_protocol(write_protocol(tmp_path, uecu_text(default_text)))
     with SimulatedRig(protocol, "S04") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             _drive("uecu", protocol, rig, devices)
         finally:

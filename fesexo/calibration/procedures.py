@@ -5,8 +5,12 @@ into models. Everything passes through the supervisor via the control loop.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +30,9 @@ def _no_progress(_fraction: float) -> None:
     return None
 
 
+HELD_AT_SETPOINT_RAD = 0.01  # an arm this close to the hold's set-point is held there (see held)
+KEEP_SEGMENT_S = 0.02  # the holding thread's segments (see ArmedRig.held): how long a measurement may wait
+SWITCH_INTERVAL_S = 0.0002  # GIL switch interval while a thread holds the arm beside the workflow's work
 REST_SETTLE_S = 0.1  # held with stimulation off before a lockstep rest jumps ahead
 
 
@@ -53,6 +60,11 @@ class ArmedRig:
         self.hold_law = PositionHold(g.kp, g.ki, g.kd, protocol.safety.exo_torque_max_nm)
         last = supervisor.exo.last
         self.setpoint_rad = last.theta_rad if last is not None else 0.0
+        self._holder: threading.Thread | None = None  # see held()
+        self._holder_failure: BaseException | None = None
+        self._turn = threading.Lock()
+        self._main_wants = threading.Event()
+        self._after_release: list[Callable[[], object]] = []
 
     def _torque(self, reference: Callable[[float], float]) -> Callable[[float, JointState], float]:
         law, dt = self.hold_law, self.period_s
@@ -62,18 +74,108 @@ class ArmedRig:
 
         return torque
 
+    @contextmanager
+    def _my_turn(self) -> Iterator[None]:
+        """The workflow's segment: the holding thread (see held) steps aside for it."""
+        if self._holder is None:
+            yield
+            return
+        self._main_wants.set()
+        try:
+            with self._turn:
+                self._raise_holder_failure()
+                yield
+        finally:
+            self._main_wants.clear()
+
     def move(self, target_rad: float, duration_s: float) -> Recording:
         """Minimum-jerk move from where the joint is now (another controller may have moved it)."""
-        last = self.loop.supervisor.exo.last
-        start = last.theta_rad if last is not None else self.setpoint_rad
-        self.setpoint_rad = target_rad
-        return self.loop.run(
-            duration_s, self._torque(lambda t: minimum_jerk(t, duration_s, start, target_rad))
-        )
+        with self._my_turn():
+            last = self.loop.supervisor.exo.last
+            start = last.theta_rad if last is not None else self.setpoint_rad
+            self.setpoint_rad = target_rad
+            return self.loop.run(
+                duration_s, self._torque(lambda t: minimum_jerk(t, duration_s, start, target_rad))
+            )
 
     def hold(self, duration_s: float, pulses: PulseLaw | None = None) -> Recording:
+        with self._my_turn():
+            return self._segment(duration_s, pulses)
+
+    def _segment(self, duration_s: float, pulses: PulseLaw | None) -> Recording:
         target = self.setpoint_rad
         return self.loop.run(duration_s, self._torque(lambda _t: target), pulses)
+
+    def new_measurement(self) -> None:
+        """A measurement starts (a hold angle, a search train, a recruitment sequence, a map visit):
+        the deadline-miss budget counts per measurement, as it counts per trial in the trials."""
+        self.loop.supervisor.reset_deadline_budget()
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """While inside, the arm stays held whenever this rig runs no segment of its own: the work
+        between measurements (a fit, a figure, a durable write, a question to the operator) takes
+        from milliseconds to minutes, and a drive left without commands drops its torque after its
+        timeout. A thread holds in short segments, taking turns with move/hold/rest; a stop it meets
+        is raised at the next segment or on the way out. In lockstep no time passes meanwhile."""
+        if not self.loop.paced or self._holder is not None:
+            yield
+            return
+        supervisor = self.loop.supervisor
+        last = supervisor.exo.last
+        if last is not None and abs(last.theta_rad - self.setpoint_rad) > HELD_AT_SETPOINT_RAD:
+            # another controller (a trial) left the arm elsewhere: hold it where it is, afresh
+            self.setpoint_rad = last.theta_rad
+            self.hold_law.integral = 0.0
+        stop = threading.Event()
+
+        def keep() -> None:
+            try:
+                while not stop.is_set():
+                    if self._main_wants.is_set():
+                        stop.wait(self.period_s)
+                        continue
+                    with self._turn:
+                        if not self._main_wants.is_set() and not stop.is_set():
+                            supervisor.only_holding = True
+                            try:
+                                self._segment(KEEP_SEGMENT_S, _silence)
+                            finally:
+                                supervisor.only_holding = False
+            except BaseException as exc:  # handed to the workflow's thread, which raises it
+                self._holder_failure = exc
+
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)  # the holding thread gets the GIL within 0.2 ms
+        self._holder = threading.Thread(target=keep, name="fesexo-hold", daemon=True)
+        self._holder.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            self._holder.join()
+            self._holder = None
+            sys.setswitchinterval(switch)
+        self._raise_holder_failure()
+
+    def when_released(self, path: Path, draw: Callable[[Path], object]) -> Path:
+        """A figure for ``path``: on the wall clock it is drawn at released() (drawing holds the GIL
+        for tens of milliseconds, longer than a held arm's loop may wait), in lockstep now."""
+        if self.loop.paced:
+            self._after_release.append(lambda: draw(path))
+        else:
+            draw(path)
+        return path
+
+    def released(self) -> None:
+        """The rig is released: do the work kept for now."""
+        while self._after_release:
+            self._after_release.pop(0)()
+
+    def _raise_holder_failure(self) -> None:
+        failure, self._holder_failure = self._holder_failure, None
+        if failure is not None:
+            raise failure
 
     def rest(self, duration_s: float) -> None:
         """The subject rests without stimulation, the arm held where it is; nothing is recorded."""
@@ -102,6 +204,7 @@ class GravityHolds:
 def measure_gravity(rig: ArmedRig, s: GravityCalibration, progress: Progress = _no_progress) -> GravityHolds:
     parts, thetas, taus = [], [], []
     for i, angle in enumerate(s.angles_rad):
+        rig.new_measurement()
         rig.move(angle, s.move_s)
         rig.hold(s.settle_s)
         rec = rig.hold(s.hold_s)
@@ -153,6 +256,7 @@ def search_pulse_widths(
     while pw <= ceiling_s + 1e-12:
         if not ask_comfort(muscle, pw):
             break
+        rig.new_measurement()
         accepted = pw
 
         def train(t: float, _st: JointState, level: float = pw) -> dict[str, float]:
@@ -237,6 +341,7 @@ def run_recruitment_sequence(
     progress: Progress = _no_progress,
 ) -> RecruitmentSequence:
     events, total = sequence_events(s)
+    rig.new_measurement()
     rig.hold(1.0)  # settle before the baseline
     chunks, done = [], 0.0
     step = 2.0
@@ -294,6 +399,7 @@ def measure_torque_map(
     for _ in range(s.passes):
         for angle in rng.permutation(np.array(s.angles_rad)):
             order.append(float(angle))
+            rig.new_measurement()
             rig.move(float(angle), s.move_s)
             rig.hold(s.settle_s)
             for muscle, (pw_min, pw_max) in pw_range_s.items():

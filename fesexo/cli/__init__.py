@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "calibrate": (
         "fesexo.cli.calibrate",
         "calibrate",
-        "Calibrate a subject step by step: details, gravity model, recruitment curves, torque map.",
+        "Calibrate a subject step by step: details, joint zero, gravity, recruitment, torque map.",
     ),
     "run": (
         "fesexo.cli.run",

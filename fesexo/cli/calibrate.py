@@ -10,8 +10,9 @@ from typing import Annotated
 import typer
 
 from fesexo.cli.operator import RichOperator
-from fesexo.cli.ui import guarded, show_next
+from fesexo.cli.ui import CanChannelOpt, CanInterfaceOpt, StimulatorPortOpt, guarded, show_next
 from fesexo.errors import ConfigError
+from fesexo.hardware.connect import Wiring
 from fesexo.protocol import load_protocol
 from fesexo.session.store import STEPS, session_path, sessions_folder
 from fesexo.workflow.calibrate import CalibrationResult
@@ -24,16 +25,27 @@ def calibrate(
     sessions: Annotated[Path, typer.Option("--sessions", help="Folder of session files.")] = Path("sessions"),
     yes: Annotated[bool, typer.Option("--yes", help="Accept every default (unattended runs).")] = False,
     step: Annotated[
-        str | None, typer.Option("--step", help="Run one step: gravity, recruitment or torque-map.")
+        str | None, typer.Option("--step", help="Run one step: zero, gravity, recruitment or torque-map.")
     ] = None,
     redo: Annotated[bool, typer.Option("--redo", help="Repeat the --step even if it is done.")] = False,
+    can_interface: CanInterfaceOpt = None,
+    can_channel: CanChannelOpt = None,
+    stimulator_port: StimulatorPortOpt = None,
 ) -> None:
-    """Calibrate a subject step by step: details, gravity model, recruitment curves, torque map."""
-    guarded(run_calibration)(subject, protocol_file, sessions, yes, step, redo)
+    """Calibrate a subject step by step: details, joint zero, gravity, recruitment, torque map."""
+    guarded(run_calibration)(
+        subject, protocol_file, sessions, yes, step, redo, (can_interface, can_channel, stimulator_port)
+    )
 
 
 def run_calibration(
-    subject: str, protocol_file: Path | None, sessions: Path, yes: bool, step: str | None, redo: bool
+    subject: str,
+    protocol_file: Path | None,
+    sessions: Path,
+    yes: bool,
+    step: str | None,
+    redo: bool,
+    wiring: tuple[str | None, str | None, str | None] = (None, None, None),
 ) -> CalibrationResult:
     if not subject or any(c in subject for c in "/\\") or subject.startswith("."):
         raise ConfigError(
@@ -48,7 +60,7 @@ def run_calibration(
     sessions_folder(sessions, create=True)  # before the first question: a file or read-only folder fails now
     protocol = load_protocol(protocol_file)
     path = session_path(sessions, subject)
-    result = calibrate_subject(path, subject, protocol, RichOperator(yes), step, redo)
+    result = calibrate_subject(path, subject, protocol, RichOperator(yes), step, redo, Wiring(*wiring))
     if result.remaining:
         show_next(
             f"fesexo calibrate --subject {subject} --step {result.remaining[0]}", sessions, protocol_file

@@ -11,12 +11,28 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from fesexo.cli.ui import SIGNALS_SEEN, CtrlC, console, guarded, raise_if_signalled
+from fesexo.cli.operator import RichOperator
+from fesexo.cli.ui import (
+    SIGNALS_SEEN,
+    CanChannelOpt,
+    CanInterfaceOpt,
+    CtrlC,
+    StimulatorPortOpt,
+    console,
+    guarded,
+    raise_if_signalled,
+)
 from fesexo.devices import STIMULATOR_MODELS
+from fesexo.hardware.connect import Wiring
+from fesexo.hardware.exo_can import bus_config
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.loop import REALTIME_PRIORITY, realtime_scheduling
 from fesexo.protocol import load_protocol
 from fesexo.workflow.rig import connected_rig
+from fesexo.workflow.zeroing import take_zero
 
+SERVED_RIG_PRIORITY = REALTIME_PRIORITY - 10  # below the host's loop: the host's deadlines come first
+DEFAULT_GROUP = "239.74.163.2"  # python-can's udp_multicast default IPv4 group (UdpMulticastBus)
 app = typer.Typer(help="Check the rig the protocol names, or serve the simulated rig.", no_args_is_help=True)
 
 ProtocolOpt = Annotated[
@@ -33,13 +49,24 @@ def check(
     realtime: Annotated[
         bool, typer.Option("--realtime", help="Run the simulated rig on the wall clock.")
     ] = False,
+    yes: Annotated[
+        bool, typer.Option("--yes", "-y", help="The arm is at the reference posture: do not ask.")
+    ] = False,
+    can_interface: CanInterfaceOpt = None,
+    can_channel: CanChannelOpt = None,
+    stimulator_port: StimulatorPortOpt = None,
 ) -> None:
-    """Connect, enable, hold the current angle for 1 s, one brief low stimulus per channel, release."""
+    """Zero the joint at the reference posture (for this check only), connect, enable, hold the
+    current angle for 1 s, one brief low stimulus per channel, release."""
     protocol = load_protocol(protocol_file)
-    with connected_rig(protocol, subject, realtime) as (sim, _devices, sup):
+    wiring = Wiring(can_interface, can_channel, stimulator_port)
+    with connected_rig(protocol, subject, realtime, wiring=wiring) as (sim, devices, sup):
         st = protocol.rig.stimulator
         paced = sim is None or realtime
         with sup.signals():
+            # a zero for this check only, at the reference posture (a session keeps its own)
+            zero, _spread = take_zero(protocol, devices, sim, RichOperator(yes))
+            devices.exo.zero = zero
             state = sup.arm(protocol.stimulation.frequency_hz)
             hold_rad = state.theta_rad
             gains = protocol.control.pd
@@ -123,21 +150,65 @@ def list_devices() -> None:
 
 @app.command("serve")
 @guarded
-def serve(protocol_file: ProtocolOpt = None, subject: SubjectOpt = "S01") -> None:
-    """Keep a real-time simulated rig running for external tools; Ctrl-C stops it cleanly."""
+def serve(
+    protocol_file: ProtocolOpt = None,
+    subject: SubjectOpt = "S01",
+    can_group: Annotated[
+        str,
+        typer.Option(
+            "--can-channel",
+            help="The udp_multicast group the drive is put on: GROUP or GROUP:PORT (IPv4 multicast).",
+        ),
+    ] = DEFAULT_GROUP,
+    power_up_offset_deg: Annotated[
+        float | None,
+        typer.Option(
+            "--power-up-offset-deg",
+            help="The drive's position at the joint's 0 as it powered up (default: drawn for the subject).",
+        ),
+    ] = None,
+) -> None:
+    """Run the simulated rig in this process, on the wall clock, as a rig other processes connect to
+    through the hardware path: its drive on python-can's udp_multicast, its stimulator on a pty.
+    While the drive is released the simulated operator holds the arm at the reference posture (for
+    zeroing). Ctrl-C stops it cleanly."""
     protocol = load_protocol(protocol_file)
-    with SimulatedRig(protocol, subject, clock="realtime") as rig:
-        info = rig.describe()
-        console.print(
-            f"simulated rig up: subject {info['subject']}, CAN [bold]{info['can']}[/] "
-            f"(python-can virtual, motor id {protocol.rig.exo.motor_id}, {protocol.rig.exo.motor_model}), "
-            f"stimulator [bold]{info['stimulator']}[/] (RehaStim 2, {protocol.rig.stimulator.baudrate} baud)"
+    offset_rad = None if power_up_offset_deg is None else math.radians(power_up_offset_deg)
+    # its threads (the drive's frames, the body's clock, the stimulator) inherit this thread's
+    # scheduling: under SCHED_FIFO where allowed, below a host loop's priority, as a device's firmware
+    with (
+        realtime_scheduling(SERVED_RIG_PRIORITY) as scheduling,
+        SimulatedRig(
+            protocol,
+            subject,
+            clock="realtime",
+            power_up_offset_rad=offset_rad,
+            shared_can=can_group,
+            hold_released_at_reference=True,
+        ) as rig,
+    ):
+        info, exo = rig.describe(), protocol.rig.exo
+        bus = bus_config(info["can_interface"], info["can_channel"])
+        viewer_args = f"-i {bus['interface']} -c {bus['channel']}" + (
+            f" --port {bus['port']}" if "port" in bus else ""
         )
         console.print(
-            "the stimulator pty is open to any process; the python-can virtual bus is reachable "
-            "from this process only"
+            f"simulated rig up: subject {info['subject']}, stimulator [bold]{info['stimulator']}[/] "
+            f"({protocol.rig.stimulator.kind}, {protocol.rig.stimulator.baudrate} baud), CAN "
+            f"[bold]{info['can_interface']} {info['can_channel']}[/] (motor id {exo.motor_id}, "
+            f"{exo.motor_model})",
+            soft_wrap=True,
         )
-        console.print("press Ctrl-C to stop")
+        console.print(
+            escape(
+                f'connect with [rig] kind = "hardware", [rig.exo] interface = "{info["can_interface"]}", '
+                f'channel = "{info["can_channel"]}", [rig.stimulator] port = "{info["stimulator"]}" '
+                f"(or --can-interface, --can-channel, --stimulator-port on calibrate, run and rig check); "
+                f"watch the wire with: python -m can.viewer {viewer_args}"
+            ),
+            soft_wrap=True,
+        )
+        console.print(f"the rig's threads run under {scheduling}; press Ctrl-C to stop")
         console.file.flush()  # tools reading this through a pipe need the port path now
         try:
             while not SIGNALS_SEEN:  # a Ctrl-C whose exception a library swallowed still stops it

@@ -10,7 +10,10 @@ from typing import Annotated
 import typer
 
 from fesexo.cli.operator import RichOperator
-from fesexo.cli.ui import guarded, show_next
+from fesexo.cli.ui import CanChannelOpt, CanInterfaceOpt, StimulatorPortOpt, guarded, show_next
+from fesexo.errors import ConfigError
+from fesexo.hardware.connect import Wiring
+from fesexo.hardware.trace import TRACE_FORMATS
 from fesexo.protocol import load_protocol
 from fesexo.session.store import Session, session_path, sessions_folder
 from fesexo.workflow.trials import ScheduleResult, check_condition, run_schedule
@@ -30,9 +33,29 @@ def run(
         bool, typer.Option("--realtime", help="Run the simulated rig on the wall clock.")
     ] = False,
     yes: Annotated[bool, typer.Option("--yes", help="Confirm rest breaks automatically.")] = False,
+    can_interface: CanInterfaceOpt = None,
+    can_channel: CanChannelOpt = None,
+    stimulator_port: StimulatorPortOpt = None,
+    wire_trace: Annotated[
+        str | None,
+        typer.Option(
+            "--wire-trace",
+            help="Record every CAN frame and stimulator byte into a log beside the session: blf or asc.",
+        ),
+    ] = None,
 ) -> None:
     """Run the randomized trials of a calibrated subject (or the next trial of one condition)."""
-    guarded(run_trials)(subject, condition, trials, sessions, protocol_file, realtime, yes)
+    guarded(run_trials)(
+        subject,
+        condition,
+        trials,
+        sessions,
+        protocol_file,
+        realtime,
+        yes,
+        Wiring(can_interface, can_channel, stimulator_port),
+        wire_trace,
+    )
 
 
 def run_trials(
@@ -43,12 +66,21 @@ def run_trials(
     protocol_file: Path | None,
     realtime: bool,
     yes: bool,
+    wiring: Wiring | None = None,
+    wire_trace: str | None = None,
 ) -> ScheduleResult:
+    if wire_trace is not None and wire_trace not in TRACE_FORMATS:
+        raise ConfigError(
+            f"--wire-trace {wire_trace!r} is not a trace format",
+            hint=f"use one of {', '.join(TRACE_FORMATS)}",
+        )
     protocol = load_protocol(protocol_file)
     check_condition(protocol, condition)
     sessions_folder(sessions, create=False)
     session = Session.open(session_path(sessions, subject), subject)
-    result = run_schedule(session, protocol, RichOperator(yes), condition, trials, realtime)
+    result = run_schedule(
+        session, protocol, RichOperator(yes), condition, trials, realtime, wiring, wire_trace
+    )
     if result.trials_left:
         show_next(f"fesexo run --subject {subject}", sessions, protocol_file)
     else:

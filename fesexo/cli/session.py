@@ -44,6 +44,14 @@ def summarize(session: Session) -> dict[str, Any]:
     }
     cal: dict[str, Any] = out["calibration"]
     curves: dict[str, RecruitmentCurve] = {}
+    if "zero" in out["steps_done"]:
+        z = session.joint_zero()
+        cal["zero"] = {
+            "transmission_ratio": z["transmission_ratio"],
+            "direction": z["direction"],
+            "reference_deg": math.degrees(z["reference_rad"]),
+            "drive_rad_at_reference": z["drive_rad_at_reference"],
+        }
     if "gravity" in out["steps_done"]:
         g = GravityModel.from_dict(session.gravity_fit())
         cal["gravity"] = {
@@ -171,6 +179,12 @@ def show(
         f"{', '.join(summary['steps_done']) or 'none'}"
     )
     cal = summary["calibration"]
+    if "zero" in cal:
+        z = cal["zero"]
+        console.print(
+            f"joint zero: {z['reference_deg']:g}° where the drive read {z['drive_rad_at_reference']:.4f} rad "
+            f"(transmission ratio {z['transmission_ratio']:g}, direction {z['direction']:+d})"
+        )
     if "gravity" in cal:
         g = cal["gravity"]
         console.print(

@@ -8,7 +8,7 @@ import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, ClassVar, NoReturn, ParamSpec, TypeVar
+from typing import Annotated, Any, ClassVar, NoReturn, ParamSpec, TypeVar
 
 import typer
 import typer.core
@@ -22,6 +22,15 @@ from fesexo.errors import ConfigError, FesexoError
 console = Console()
 err_console = Console(stderr=True)
 
+# Where a hardware rig's devices are today (a replugged adapter can move): these override the
+# protocol's rig.exo.interface, rig.exo.channel and rig.stimulator.port, not the protocol (or its hash).
+CanInterfaceOpt = Annotated[
+    str | None, typer.Option("--can-interface", help="Hardware rig: the python-can interface to use.")
+]
+CanChannelOpt = Annotated[str | None, typer.Option("--can-channel", help="Hardware rig: the CAN channel.")]
+StimulatorPortOpt = Annotated[
+    str | None, typer.Option("--stimulator-port", help="Hardware rig: the stimulator's serial port.")
+]
 P = ParamSpec("P")
 R = TypeVar("R")
 

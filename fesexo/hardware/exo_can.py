@@ -8,14 +8,32 @@ caller always gets a fresh joint state or a DeviceError.
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import can
 
-from fesexo.errors import DeviceError
+from fesexo.errors import DeviceError, JointZeroError
 from fesexo.hardware import cubemars
 from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply
+from fesexo.hardware.joint import JointZero
 from fesexo.protocol import ExoRig
+
+UDP_MULTICAST = "udp_multicast"
+
+
+def bus_config(interface: str, channel: str) -> dict[str, Any]:
+    """python-can's Bus arguments for an interface and channel. udp_multicast's channel is a
+    multicast group, ``GROUP`` or ``GROUP:PORT``: on Linux every group on one UDP port reaches every
+    socket bound to that port, so two rigs on one host keep apart by port, not by group."""
+    if interface == UDP_MULTICAST and channel.count(":") == 1:
+        group, port = channel.split(":")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise DeviceError(
+                f"udp_multicast channel {channel!r} has no valid port",
+                hint="write GROUP or GROUP:PORT, e.g. 239.74.163.2:43113",
+            )
+        return {"interface": interface, "channel": group, "port": int(port)}
+    return {"interface": interface, "channel": channel}
 
 
 class JointState(NamedTuple):
@@ -40,23 +58,35 @@ class MotorFaultError(DeviceError):
 
 
 class ExoDrive:
-    """Enable, command torque and read back the joint state, disable."""
+    """Enable, command torque and read back the joint state, disable.
 
-    def __init__(self, rig: ExoRig, reply_timeout_s: float, bus: can.BusABC | None = None) -> None:
+    The drive speaks its own shaft; ``zero`` (a JointZero, from the session's zeroing step) maps it
+    onto the joint, so the joint states it returns and the torques it takes are the elbow's. Without
+    a zero it only reads its raw position (the motor released) and refuses to enable."""
+
+    def __init__(
+        self,
+        rig: ExoRig,
+        reply_timeout_s: float,
+        bus: can.BusABC | None = None,
+        zero: JointZero | None = None,
+    ) -> None:
         self.rig = rig
         self.model = cubemars.model(rig.motor_model)
         self.codec = cubemars.codec(self.model)
         self.reply_timeout_s = reply_timeout_s
+        self.zero = zero
         self._bus = bus
         self.enabled = False
-        self.last: JointState | None = None
+        self.last: JointState | None = None  # the last reply on the joint (None before a zero)
+        self.last_reply: MotorReply | None = None  # ... and as the drive sent it
         self.last_reply_s = 0.0  # the bus's receive timestamp of that reply (its interface's time base)
 
     def open(self) -> None:
         if self._bus is None:
             try:
                 self._bus = can.Bus(
-                    interface=self.rig.interface, channel=self.rig.channel, bitrate=self.rig.bitrate
+                    **bus_config(self.rig.interface, self.rig.channel), bitrate=self.rig.bitrate
                 )
             except (can.CanError, OSError, ValueError, ImportError) as exc:
                 raise DeviceError(
@@ -70,7 +100,7 @@ class ExoDrive:
             raise DeviceError("exoskeleton drive is not open", hint="call open() first")
         return self._bus
 
-    def _exchange(self, data: bytes) -> JointState:
+    def _exchange(self, data: bytes) -> MotorReply:
         bus = self.bus
         try:
             bus.send(can.Message(arbitration_id=self.rig.motor_id, data=data, is_extended_id=False))
@@ -88,37 +118,72 @@ class ExoDrive:
             if msg.arbitration_id == self.rig.motor_id or not msg.data or msg.data[0] != self.rig.motor_id:
                 continue  # our own frame or another node's traffic
             reply: MotorReply = self.codec.decode_reply(bytes(msg.data))
-            state = JointState(
-                reply.position_rad, reply.velocity_rad_s, reply.torque_nm, reply.temperature_c, reply.fault
-            )
-            self.last, self.last_reply_s = state, msg.timestamp
+            self.last_reply, self.last_reply_s = reply, msg.timestamp
+            if self.zero is not None:
+                self.last = self._on_joint(reply)
             if reply.fault is not MotorFault.NONE:
                 raise MotorFaultError(reply.fault)
-            return state
+            return reply
+
+    def _on_joint(self, reply: MotorReply) -> JointState:
+        z = self.zero
+        assert z is not None
+        return JointState(
+            z.joint_rad(reply.position_rad),
+            z.joint_velocity_rad_s(reply.velocity_rad_s),
+            z.joint_torque_nm(reply.torque_nm),
+            reply.temperature_c,
+            reply.fault,
+        )
+
+    def _joint_exchange(self, data: bytes) -> JointState:
+        self._exchange(data)
+        assert self.last is not None
+        return self.last
+
+    def read_positions_rad(self, readings: int = 20) -> list[float]:
+        """The drive's own position (its shaft, its power-up origin) in ``readings`` replies to
+        motor-mode-off frames: the motor stays released (zeroing and its check)."""
+        if self.enabled:
+            raise DeviceError(
+                "the drive's raw position is read with the motor released", hint="disable the drive first"
+            )
+        return [self._exchange(cubemars.EXIT_MOTOR_MODE).position_rad for _ in range(readings)]
 
     def enable(self, set_zero: bool = False) -> JointState:
-        """Enter motor mode (and set the current position as zero only when asked)."""
-        state = self._exchange(cubemars.ENTER_MOTOR_MODE)
+        """Enter motor mode (and set the drive's current position as its zero only when asked);
+        refused without the joint's zero, since no joint angle or limit could be checked."""
+        if self.zero is None:
+            raise JointZeroError(
+                "the exoskeleton joint has no zero for this drive: refusing to arm",
+                hint="run the zeroing step (fesexo calibrate --step zero) at the reference posture",
+            )
+        state = self._joint_exchange(cubemars.ENTER_MOTOR_MODE)
         self.enabled = True
         if set_zero:
-            state = self._exchange(cubemars.SET_ZERO)
+            state = self._joint_exchange(cubemars.SET_ZERO)
         return state
 
     def command(self, cmd: MotorCommand) -> JointState:
-        return self._exchange(self.codec.encode_command(cmd))
+        """A set-point in the drive's own terms (its shaft); the reply on the joint."""
+        return self._joint_exchange(self.codec.encode_command(cmd))
 
     def command_torque(self, tau_nm: float) -> JointState:
-        """Pure torque set-point (K_p = K_d = 0); returns the joint state the drive reports."""
-        return self.command(MotorCommand(torque_nm=tau_nm))
+        """Pure joint torque set-point (K_p = K_d = 0), sent as the drive's torque through the
+        transmission; returns the joint state the drive reports."""
+        z = self.zero
+        if z is None:
+            raise JointZeroError("the joint has no zero", hint="run the zeroing step first")
+        return self.command(MotorCommand(torque_nm=z.drive_torque_nm(tau_nm)))
 
-    def disable(self) -> JointState:
-        """Zero torque, then exit motor mode."""
+    def disable(self) -> JointState | None:
+        """Zero torque, then exit motor mode (with or without a zero: releasing always works)."""
         try:
-            self.command_torque(0.0)
+            self._exchange(self.codec.encode_command(MotorCommand()))
         finally:
             self.enabled = False
-            state = self._exchange(cubemars.EXIT_MOTOR_MODE)
-        return state
+            self._exchange(cubemars.EXIT_MOTOR_MODE)
+        return self.last
 
     def close(self) -> None:
         if self._bus is not None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import select
+import termios
 import time
 from collections import deque
 from collections.abc import Callable
@@ -60,6 +61,7 @@ class SerialLink:
         self.baudrate = baudrate
         self.parity = parity
         self._port = serial_port
+        self.tap: Callable[[bytes, bool], None] | None = None  # a wire trace: (bytes, to the device)
 
     def open(self, what: str) -> None:
         if self._port is None:
@@ -72,7 +74,7 @@ class SerialLink:
                     stopbits=serial.STOPBITS_ONE,
                     timeout=0,
                 )
-            except (serial.SerialException, OSError, ValueError) as exc:
+            except (serial.SerialException, OSError, ValueError, termios.error) as exc:
                 raise DeviceError(
                     f"cannot open stimulator port {self.port_name}: {exc}",
                     hint=f"check rig.stimulator.port and that the {what} is on and connected",
@@ -87,6 +89,8 @@ class SerialLink:
     def write(self, frame: bytes) -> None:
         try:
             self.port.write(frame)
+            if self.tap is not None:
+                self.tap(frame, True)
         except (serial.SerialException, OSError) as exc:
             raise DeviceError(f"stimulator write failed: {exc}", hint="check the stimulator's cable") from exc
 
@@ -97,12 +101,28 @@ class SerialLink:
         if not waiting and timeout_s > 0.0:
             select.select([port.fileno()], [], [], timeout_s)
             waiting = port.in_waiting
-        return bytes(port.read(waiting)) if waiting else b""
+        data = bytes(port.read(waiting)) if waiting else b""
+        if data and self.tap is not None:
+            self.tap(data, False)
+        return data
 
     def close(self) -> None:
         if self._port is not None:
             self._port.close()
             self._port = None
+
+
+class SerialDriver:
+    """What every stimulator driver does with its serial line alone: close it, tap it."""
+
+    link: SerialLink
+
+    def close(self) -> None:
+        self.link.close()
+
+    def tap(self, listener: Callable[[bytes, bool], None] | None) -> None:
+        """Hand every byte this driver sends and receives to ``listener`` (a wire trace), or stop."""
+        self.link.tap = listener
 
 
 Reply = TypeVar("Reply")
@@ -161,7 +181,7 @@ class OwedReplies(Generic[Reply]):
         return last
 
 
-class RehaStim2:
+class RehaStim2(SerialDriver):
     """Hasomed RehaStim 2 in ScienceMode 2 (460800 baud, 8E1)."""
 
     device = STIMULATOR_MODELS["rehastim2"]
@@ -304,15 +324,12 @@ class RehaStim2:
         self._send(sm.StopChannelListMode())
         self._await_ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK)  # also settles any update still due
 
-    def close(self) -> None:
-        self.link.close()
-
 
 UECU_SYNC = 0xAA
 UECU_INTERPHASE_DELAY_US = 10
 
 
-class UECU:
+class UECU(SerialDriver):
     """Case Western UECU surface stimulator (9600 baud, 8N1): one schedule, one event per channel."""
 
     device = STIMULATOR_MODELS["uecu"]
@@ -443,6 +460,3 @@ class UECU:
         self.running = False
         self._owed.clear()  # stopping: only the halt's own reply matters now
         self._request(uecu.Halt(0))
-
-    def close(self) -> None:
-        self.link.close()

@@ -125,15 +125,26 @@ def setting(
     min_length: int | None = None,
     default: Any = ...,
     default_factory: Callable[[], Any] | None = None,
+    validate_default: bool = False,
 ) -> Any:
     """Declare one protocol field: ``doc`` says what it is, ``unit`` its SI unit (edge-unit types
     carry their own), ``key`` the file's name for it where it differs from the attribute (a file's
-    ``joint_min_deg`` is ``joint_min_rad`` inside), and the allowed range in the file's unit."""
+    ``joint_min_deg`` is ``joint_min_rad`` inside), and the allowed range in the file's unit; a
+    default with ``validate_default`` is in the file's unit too (converted as a file's value is)."""
     extra: dict[str, Any] = {"json_schema_extra": cast(Any, {"unit": unit})} if unit else {}
     if default_factory is not None:
         return Field(default_factory=default_factory, alias=key, description=doc, **extra)
     return Field(
-        default, alias=key, description=doc, ge=ge, gt=gt, le=le, lt=lt, min_length=min_length, **extra
+        default,
+        alias=key,
+        description=doc,
+        ge=ge,
+        gt=gt,
+        le=le,
+        lt=lt,
+        min_length=min_length,
+        validate_default=validate_default,
+        **extra,
     )
 
 

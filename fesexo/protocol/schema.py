@@ -483,6 +483,31 @@ class ExoRig(Section):
     bitrate: Whole = setting("CAN bit rate", "bit/s", ge=10_000, le=8_000_000)
     motor_id: Whole = setting("the drive's CAN id", ge=1, le=0x7FF)
     motor_model: MotorModel = setting("the drive (docs/devices.md)")
+    transmission_ratio: Number = setting(
+        "the drive's output radians per joint radian (1 = the drive on the elbow's axis)",
+        gt=0,
+        le=100,
+        default=1.0,
+    )
+    direction: Whole = setting(
+        "+1 if the drive's positive rotation flexes the elbow, -1 if it extends it", default=1
+    )
+    reference_posture_rad: Degrees = setting(
+        "the elbow angle of the posture the joint is zeroed at (0 = a right angle)",
+        key="reference_posture_deg",
+        ge=-180,
+        le=180,
+        default=0.0,
+        validate_default=True,
+    )
+    zero_tolerance_rad: Degrees = setting(
+        "how far the drive may read from the stored zero at the reference posture before it refuses to arm",
+        key="zero_tolerance_deg",
+        gt=0,
+        le=20,
+        default=3.0,
+        validate_default=True,
+    )
 
 
 class MuscleChannels(Section):
@@ -727,17 +752,49 @@ def _check_control(p: ProtocolFile) -> None:
         )
 
 
+def _check_drive(exo: ExoRig, safety: Safety) -> None:
+    """The joint's limits through the transmission, against the drive's documented ranges."""
+    model, ratio = MOTOR_MODELS[exo.motor_model], exo.transmission_ratio
+    if exo.direction not in (1, -1):
+        raise Problem("rig.exo.direction", exo.direction, "1 or -1")
+    joint_peak_nm = model.torque_limit_nm * ratio
+    if safety.exo_torque_max_nm > joint_peak_nm + 1e-9:
+        raise Problem(
+            "safety.exo_torque_max_nm",
+            safety.exo_torque_max_nm,
+            f"≤ the {model.name}'s peak torque at the joint ({model.torque_limit_nm:g} N·m × ratio "
+            f"{ratio:g} = {joint_peak_nm:g} N·m)",
+        )
+    joint_speed_deg_s = math.degrees(model.velocity_max_rad_s / ratio)
+    if safety.velocity_max_rad_s * ratio > model.velocity_max_rad_s + 1e-9:
+        raise Problem(
+            "safety.velocity_max_deg_s",
+            round(math.degrees(safety.velocity_max_rad_s), 6),
+            f"≤ {joint_speed_deg_s:g} (the {model.name} reports ±{model.velocity_max_rad_s:g} rad/s, "
+            f"÷ ratio {ratio:g} at the joint)",
+        )
+    span_rad = (safety.joint_max_rad - safety.joint_min_rad) * ratio
+    if span_rad > 2 * model.position_max_rad:
+        raise Problem(
+            "rig.exo.transmission_ratio",
+            ratio,
+            f"≤ {2 * model.position_max_rad / (safety.joint_max_rad - safety.joint_min_rad):.3g}: the "
+            f"joint's range times the ratio must fit the {model.name}'s ±{model.position_max_rad:g} rad",
+        )
+    if not safety.joint_min_rad <= exo.reference_posture_rad <= safety.joint_max_rad:
+        raise Problem(
+            "rig.exo.reference_posture_deg",
+            round(math.degrees(exo.reference_posture_rad), 6),
+            f"an angle inside the joint limits ({math.degrees(safety.joint_min_rad):g}° to "
+            f"{math.degrees(safety.joint_max_rad):g}°)",
+        )
+
+
 def _check_rig(p: ProtocolFile) -> None:
     rig, safety = p.rig, p.safety
     if rig.kind == "sim" and rig.exo.interface != "virtual":
         raise Problem("rig.exo.interface", rig.exo.interface, '"virtual" when rig.kind = "sim"')
-    model = MOTOR_MODELS[rig.exo.motor_model]
-    if safety.exo_torque_max_nm > model.torque_limit_nm:
-        raise Problem(
-            "safety.exo_torque_max_nm",
-            safety.exo_torque_max_nm,
-            f"≤ the {model.name}'s peak torque ({model.torque_limit_nm:g} N·m)",
-        )
+    _check_drive(rig.exo, safety)
     st = rig.stimulator
     device = STIMULATOR_MODELS[st.kind]
     if rig.kind != "sim" and st.port == "auto":

@@ -27,8 +27,9 @@ from fesexo.errors import ConfigError, SessionError
 from fesexo.protocol import Condition, Protocol, parse_protocol, scheduled_conditions
 
 FORMAT_VERSION = 2  # 2: the trajectory as run is stored, and the protocol hash covers it
-STEPS = ("gravity", "recruitment", "torque-map")
+STEPS = ("zero", "gravity", "recruitment", "torque-map")
 _STEP_GROUPS = {
+    "zero": "calibration/zero",
     "gravity": "calibration/gravity",
     "recruitment": "calibration/recruitment",
     "torque-map": "calibration/torque_map",
@@ -277,6 +278,7 @@ class TrialInfo:
     deadline_misses: int
     wall_s: float
     finished: str
+    wire_trace: str = ""  # the file (beside the session) that traced the wire during it, if one did
 
 
 @dataclass(frozen=True)
@@ -415,6 +417,11 @@ class Session:
         with self._read() as f:
             return _read_tree(f["simulator/truth"]) if "simulator/truth" in f else None
 
+    def joint_zero(self) -> dict[str, Any]:
+        """The zeroing step's drive-to-joint mapping (fesexo.hardware.joint.JointZero.to_dict)."""
+        with self._read() as f:
+            return _read_tree(_step(f, "zero")["mapping"])
+
     def gravity_fit(self) -> dict[str, Any]:
         with self._read() as f:
             return _read_tree(_step(f, "gravity")["fit"])
@@ -544,6 +551,18 @@ class Session:
         return frame
 
     # ------------------------------------------------------------------ writes
+    def write_zero(self, mapping: dict[str, Any], reading_spread_rad: float) -> None:
+        """The zeroing step: the drive-to-joint mapping taken at the reference posture, and how far
+        the drive's readings there spread (the arm was held still if it is small)."""
+
+        def write(f: h5py.File) -> None:
+            g = _replace_group(f, _STEP_GROUPS["zero"])
+            _write_tree(g.create_group("mapping"), mapping)
+            g.attrs["reading_spread_rad"] = reading_spread_rad
+            g.attrs["complete"] = True
+
+        self._atomic(write)
+
     def write_gravity(
         self,
         target_rad: np.ndarray,
@@ -704,6 +723,7 @@ def _trial_info(name: str, g: h5py.Group) -> TrialInfo:
         deadline_misses=int(a.get("deadline_misses", 0)),
         wall_s=float(a.get("wall_s", float("nan"))),
         finished=_text(a.get("finished", "")),
+        wire_trace=_text(a.get("wire_trace", "")),
     )
 
 

@@ -34,6 +34,8 @@ from fesexo.calibration.recruitment import (
 from fesexo.calibration.torque_map import TorqueMap
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ConfigError, SessionError
+from fesexo.hardware.connect import Wiring
+from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.sim.subject import MUSCLE_SIGN, virtual_subject
 from fesexo.loop import Recording
@@ -42,6 +44,7 @@ from fesexo.session.store import STEPS, RecruitmentRecord, Session, TorqueMapRec
 from fesexo.trial.registry import check_controllers
 from fesexo.workflow.operator import Operator, Progress
 from fesexo.workflow.rig import connected_rig
+from fesexo.workflow.zeroing import check_session_zero, take_zero
 
 T = TypeVar("T")
 CHECKLIST = (
@@ -68,10 +71,12 @@ def calibrate(
     operator: Operator,
     step: str | None = None,
     redo: bool = False,
+    wiring: Wiring | None = None,
 ) -> CalibrationResult:
     """Calibrate a subject into the session file at ``path``: a new file starts with the subject's
     details; an existing one resumes at its first unfinished step (or runs ``step``, again with
-    ``redo``). Refuses a session recorded with another protocol."""
+    ``redo``). Refuses a session recorded with another protocol. ``wiring``: where a hardware rig's
+    devices are today, if not where the protocol says."""
     path = Path(path)
     if step is not None and step not in STEPS:
         raise ConfigError(f"{step!r} is not a calibration step", hint=f"use one of {', '.join(STEPS)}")
@@ -105,18 +110,50 @@ def calibrate(
             "the torque map needs the recruitment curves first",
             hint=f"run: fesexo calibrate --subject {subject} --step recruitment",
         )
-    with connected_rig(protocol, subject) as (sim, _devices, sup), sup.signals():
-        sup.arm(protocol.stimulation.frequency_hz)
-        rig = ArmedRig(protocol, sup, paced=sim is None, fast_forward=sim.rest if sim is not None else None)
+    if "zero" not in done and "zero" not in todo:
+        todo.insert(0, "zero")  # nothing is armed before the joint has its zero
+    with connected_rig(protocol, subject, wiring=wiring) as (sim, devices, sup), sup.signals():
         written = 0
-        for name in todo:
-            if name == "torque-map":  # from here on the subject's own ceilings hold
-                sup.set_subject_limits(*stimulation_ceilings(stored_curves(session)))
-            _run_step(name, protocol, rig, sim, session, operator)
+
+        def keep_events() -> None:
+            nonlocal written
             session.add_events([(e.time_s, e.kind, e.detail) for e in sup.events[written:]])
             written = len(sup.events)
-            result.ran.append(name)
-        sup.release()
+
+        try:
+            if "zero" in todo:  # the joint's zero first: nothing is armed before it
+                _zero_step(protocol, devices, sim, session, operator)
+                result.ran.append("zero")
+            else:
+                check_session_zero(session, protocol, devices, sup, sim, operator)
+            keep_events()
+            steps = [name for name in todo if name != "zero"]
+            if steps:
+                sup.arm(protocol.stimulation.frequency_hz)
+                rig = ArmedRig(
+                    protocol, sup, paced=sim is None, fast_forward=sim.rest if sim is not None else None
+                )
+                with rig.held():  # the arm is held through the fits, writes and questions too
+                    for name in steps:
+                        if name == "torque-map":  # from here on the subject's own ceilings hold
+                            sup.set_subject_limits(*stimulation_ceilings(stored_curves(session)))
+                        _run_step(name, protocol, rig, sim, session, operator)
+                        keep_events()
+                        result.ran.append(name)
+                sup.release()
+                keep_events()
+                rig.released()  # the figures, drawn now that no loop needs the interpreter
+        except BaseException as exc:
+            # a stop keeps its events (why the rig stopped), written once the rig is safe; if they
+            # cannot be written, the stop is still what is reported
+            if sup.armed:
+                sup.record("safe-state", f"stopped by {type(exc).__name__}: {exc}")
+                sup.safe_state()
+            try:
+                keep_events()
+            except Exception as write_exc:
+                exc.add_note(f"the stop's safety events could not be saved: {write_exc}")
+            raise
     result.remaining = [s for s in STEPS if s not in session.steps_done()]
     if result.remaining:
         operator.say("done", "good")
@@ -135,7 +172,7 @@ def stored_curves(session: Session) -> dict[str, RecruitmentCurve]:
 
 
 def _subject_step(protocol: Protocol, subject_id: str, path: Path, operator: Operator) -> Session:
-    operator.step(1, 4, "subject details and pre-session checklist")
+    operator.step(1, 5, "subject details and pre-session checklist")
     sim = protocol.rig.kind == "sim"
     virtual = (
         virtual_subject(subject_id, protocol.rig.cohort_seed, protocol.rig.body.effects) if sim else None
@@ -164,8 +201,24 @@ def _subject_step(protocol: Protocol, subject_id: str, path: Path, operator: Ope
     return store
 
 
+def _zero_step(
+    protocol: Protocol, devices: Devices, sim: SimulatedRig | None, store: Session, operator: Operator
+) -> None:
+    operator.step(2, 5, "joint zero at the reference posture (motor released)")
+    zero, spread_rad = take_zero(protocol, devices, sim, operator)
+    store.write_zero(zero.to_dict(), spread_rad)
+    devices.exo.zero = zero
+    exo = protocol.rig.exo
+    operator.say(
+        f"joint zeroed at {math.degrees(exo.reference_posture_rad):g}° (transmission ratio "
+        f"{exo.transmission_ratio:g}, direction {exo.direction:+d}; the drive read "
+        f"{zero.drive_rad_at_reference:.4f} rad, spread {math.degrees(spread_rad):.3f}°)",
+        "good",
+    )
+
+
 def _gravity_step(protocol: Protocol, rig: ArmedRig, store: Session, operator: Operator) -> None:
-    operator.step(2, 4, "gravity model (relaxed arm, no stimulation)")
+    operator.step(3, 5, "gravity model (relaxed arm, no stimulation)")
     s = protocol.calibration.gravity
     for attempt in range(1, 4):
         holds = _with_progress(
@@ -187,8 +240,9 @@ def _gravity_step(protocol: Protocol, rig: ArmedRig, store: Session, operator: O
                 "the gravity fit is too poor to use",
                 hint="make sure the subject relaxes, then: fesexo calibrate --step gravity --redo",
             )
-    figure = figures.gravity_figure(
-        store.path.with_name(f"{store.subject_id}-gravity.png"), holds.theta_rad, holds.tau_nm, model
+    figure = rig.when_released(
+        store.path.with_name(f"{store.subject_id}-gravity.png"),
+        lambda p: figures.gravity_figure(p, holds.theta_rad, holds.tau_nm, model),
     )
 
     store.write_gravity(
@@ -224,7 +278,7 @@ def _pulse_width_range(
         if sim is not None:  # the virtual subject answers from its own comfort limit
             return pw_s <= sim.subject.muscles[m].comfort_pw_at(current) + 1e-12
         # a person must answer this one, --yes or not: no default may raise stimulation
-        return operator.confirm(
+        return operator.confirm(  # the arm stays held meanwhile (ArmedRig.held)
             f"{m} at {pw_s * 1e6:.0f} µs: is it comfortable?", default=False, subject=True
         )
 
@@ -245,7 +299,7 @@ def _pulse_width_range(
 def _recruitment_step(
     protocol: Protocol, rig: ArmedRig, sim: SimulatedRig | None, store: Session, operator: Operator
 ) -> None:
-    operator.step(3, 4, "recruitment curves (deconvolved ramps)")
+    operator.step(4, 5, "recruitment curves (deconvolved ramps)")
     s = protocol.calibration.recruitment
     analyses: dict[str, SequenceAnalysis] = {}
     raw: dict[str, tuple[Recording, np.ndarray, list[tuple[str, float, float]]]] = {}
@@ -286,7 +340,10 @@ def _recruitment_step(
         ["muscle", "pw_min (µs)", "pw_max (µs)", "T_p (ms)", "delay (ms)", "fit RMS (N·m)", "50 % at (µs)"],
         rows,
     )
-    figure = figures.recruitment_figure(store.path.with_name(f"{store.subject_id}-recruitment.png"), analyses)
+    figure = rig.when_released(
+        store.path.with_name(f"{store.subject_id}-recruitment.png"),
+        lambda p: figures.recruitment_figure(p, analyses),
+    )
 
     records = {}
     for muscle, a in analyses.items():
@@ -302,7 +359,7 @@ def _recruitment_step(
 def _torque_map_step(
     protocol: Protocol, rig: ArmedRig, store: Session, curves: dict[str, RecruitmentCurve], operator: Operator
 ) -> None:
-    operator.step(4, 4, "maximum-torque map (Gaussian-process regression)")
+    operator.step(5, 5, "maximum-torque map (Gaussian-process regression)")
     s = protocol.calibration.torque_map
     seed = int.from_bytes(store.subject_id.encode()[:8].ljust(8, b"\0"), "little") ^ protocol.rig.cohort_seed
     rng = np.random.default_rng(seed)
@@ -337,7 +394,10 @@ def _torque_map_step(
     for m, tm in maps.items():
         for note in tm.fit_notes:
             operator.say(f"note ({m} map): {note} — check the plot for wiggles between angles", "warning")
-    figure = figures.torque_map_figure(store.path.with_name(f"{store.subject_id}-torque-map.png"), maps)
+    figure = rig.when_released(
+        store.path.with_name(f"{store.subject_id}-torque-map.png"),
+        lambda p: figures.torque_map_figure(p, maps),
+    )
 
     store.write_torque_map(
         np.asarray(points.order_rad),

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
+from pathlib import Path
 
-from fesexo.hardware.connect import open_devices
+from fesexo.hardware.connect import Wiring, open_devices
+from fesexo.hardware.exo_can import ExoDrive
 from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.trace import WireTrace
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor, supervise
 
@@ -18,9 +22,13 @@ def connected_rig(
     subject: str,
     realtime: bool = False,
     ceilings: tuple[dict[str, float], dict[str, float]] | None = None,
+    wiring: Wiring | None = None,
+    trace: Path | None = None,
 ) -> Iterator[tuple[SimulatedRig | None, Devices, Supervisor]]:
     """The protocol's rig (the simulated one with this virtual subject on a sim rig), its drivers
-    and their supervisor, with the subject's calibrated (pulse width, current) ceilings once known;
+    and their supervisor, with the subject's calibrated (pulse width, current) ceilings once known
+    (a hardware rig's devices where ``wiring`` says, else where the protocol says), the wire traced
+    into ``trace`` (.blf or .asc) if given;
     everything is released on the way out, and whatever goes wrong the rig is made safe first."""
     with ExitStack() as stack:
         sim = None
@@ -28,10 +36,20 @@ def connected_rig(
             sim = stack.enter_context(
                 SimulatedRig(protocol, subject, clock="realtime" if realtime else "lockstep")
             )
-        devices = open_devices(protocol, sim)
+        devices = open_devices(protocol, sim, wiring=wiring)
         stack.callback(devices.close)
         pw_max_s, current_a = ceilings if ceilings is not None else (None, None)
         supervisor = supervise(protocol, devices, pw_max_s=pw_max_s, subject_current_a=current_a)
+        if sim is None:
+            supervisor.record("connected", (wiring or Wiring()).describe(protocol))
+        if trace is not None:
+            exo = devices.exo
+            assert isinstance(exo, ExoDrive)
+            stamp = sim.now if sim is not None else time.time  # the CAN bus's own time base
+            wire = stack.enter_context(WireTrace(trace, exo.rig.interface, exo.rig.channel, stamp))
+            devices.stimulator.tap(wire.stimulator_bytes)
+            stack.callback(devices.stimulator.tap, None)
+            supervisor.record("wire-trace", trace.name)
         try:
             yield sim, devices, supervisor
         except BaseException as exc:

@@ -11,7 +11,9 @@ import numpy as np
 from fesexo.calibration.procedures import ArmedRig
 from fesexo.calibration.recruitment import stimulation_ceilings
 from fesexo.errors import ConfigError, OperatorStop
+from fesexo.hardware.connect import Wiring
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.trace import trace_path
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor
 from fesexo.session.store import Event, Session, TrialInfo
@@ -22,6 +24,7 @@ from fesexo.trial.schedule import make_schedule, schedule_seed, trial_seed
 from fesexo.trial.trajectory import load_trajectory
 from fesexo.workflow.operator import Operator
 from fesexo.workflow.rig import connected_rig
+from fesexo.workflow.zeroing import check_session_zero
 
 
 @dataclass
@@ -44,9 +47,10 @@ def write_trial(
     data: TrialData,
     events: list[Event],
     truth: dict[str, np.ndarray] | None = None,
+    wire_trace: str = "",
 ) -> None:
     """One trial attempt into the session file, with the safety events since the last write (and, on
-    the simulated rig, the simulator's truth at its samples)."""
+    the simulated rig, the simulator's truth at its samples; the wire trace's file if one ran)."""
     info = TrialInfo(
         number=f"{attempt:02d}",
         condition=data.condition,
@@ -58,6 +62,7 @@ def write_trial(
         deadline_misses=data.deadline_misses,
         wall_s=data.wall_s,
         finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        wire_trace=wire_trace,
     )
     session.write_trial(attempt, info, {name: getattr(data, name) for name in ARRAYS}, events, truth)
 
@@ -92,12 +97,16 @@ def run_schedule(
     condition: str | None = None,
     trials: int | None = None,
     realtime: bool = False,
+    wiring: Wiring | None = None,
+    wire_trace: str | None = None,
 ) -> ScheduleResult:
     """Run the subject's schedule on from where it stopped (or the next trials of one condition):
     creates the seeded schedule on the first run, a rest break after ``schedule.rest_after_trial``
     complete trials (the operator confirms it is over), every trial written before the next starts,
     an aborted one kept as aborted. Refuses a session recorded with another protocol or an
-    incomplete calibration."""
+    incomplete calibration. ``wiring``: where a hardware rig's devices are today. ``wire_trace``
+    ("blf" or "asc"): every CAN frame and stimulator byte of the run into a log beside the session
+    file, named in each trial it covers."""
     check_condition(protocol, condition)
     check_controllers(protocol)  # every condition's controller found and its params valid, first
     subject = session.subject_id
@@ -140,10 +149,16 @@ def run_schedule(
         written = len(rig_supervisor.events)
         return new
 
+    trace = None if wire_trace is None else trace_path(session.path, fmt=wire_trace)
+    traced = "" if trace is None else trace.name
     try:
         ceilings = stimulation_ceilings(model.curves)  # the subject's own, enforced by the supervisor
-        with connected_rig(protocol, subject, realtime, ceilings) as (sim, _devices, sup), sup.signals():
+        with (
+            connected_rig(protocol, subject, realtime, ceilings, wiring, trace) as (sim, devices, sup),
+            sup.signals(),
+        ):
             rig_supervisor = sup
+            check_session_zero(session, protocol, devices, sup, sim, operator)  # refuses a lost zero
             sup.arm(protocol.stimulation.frequency_hz)
             rig = ArmedRig(protocol, sup, paced=sim is None or realtime)
             for slot in todo:
@@ -168,19 +183,14 @@ def run_schedule(
                     partial = getattr(exc, "trial", None)
                     if partial is not None:
                         truth = _forearm_truth(sim, partial)
-                        write_trial(session, attempts, slot, partial, pending_events(), truth)
+                        write_trial(session, attempts, slot, partial, pending_events(), truth, traced)
                         operator.say(
                             f"{header} aborted after {len(partial.t) / 1000:.1f} s; kept as aborted", "error"
                         )
                     raise
-                write_trial(
-                    session,
-                    attempts,
-                    slot,
-                    data,
-                    pending_events(),
-                    _forearm_truth(sim, data),
-                )
+                with rig.held():  # the durable write takes its time; the arm stays held meanwhile
+                    truth = _forearm_truth(sim, data)
+                    write_trial(session, attempts, slot, data, pending_events(), truth, traced)
                 status[slot] = "complete"
                 result.trials.append(data)
                 operator.say(
@@ -190,8 +200,9 @@ def run_schedule(
                 )
                 complete = sum(1 for s in status.values() if s == "complete")
                 if complete == sched.rest_after_trial and slot != todo[-1]:
-                    _rest_break(protocol, sim, operator)
+                    _rest_break(protocol, rig, sim, operator)
             sup.release()
+            session.add_events(pending_events())  # the release too
     except BaseException as exc:
         # A stop outside a trial (arming, the moves and rests between trials) keeps its events too,
         # written once the rig is safe; if they cannot be written, the stop is still what is reported.
@@ -205,10 +216,12 @@ def run_schedule(
     return result
 
 
-def _rest_break(protocol: Protocol, sim: SimulatedRig | None, operator: Operator) -> None:
+def _rest_break(protocol: Protocol, rig: ArmedRig, sim: SimulatedRig | None, operator: Operator) -> None:
     rest = protocol.schedule.rest_s
     operator.say(f"rest break: {rest:.0f} s after trial {protocol.schedule.rest_after_trial}")
-    if not operator.confirm("the subject has rested; continue?", default=True):
+    with rig.held():  # on the wall clock the arm stays held while the operator waits for the subject
+        rested = operator.confirm("the subject has rested; continue?", default=True)
+    if not rested:
         raise OperatorStop("stopped at the rest break", hint="rerun the command to go on with the schedule")
     if sim is not None:
         sim.rest(rest)

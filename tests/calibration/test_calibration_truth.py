@@ -165,7 +165,8 @@ def test_session_file_holds_every_step_with_units(
     calibrated: dict[str, tuple[dict[str, Any], Path]], subject: str
 ) -> None:
     summary, path = calibrated[subject]
-    assert summary["steps_done"] == ["gravity", "recruitment", "torque-map"]
+    assert summary["steps_done"] == ["zero", "gravity", "recruitment", "torque-map"]
+    assert summary["calibration"]["zero"]["reference_deg"] == 0.0
     assert summary["rig"] == "sim" and summary["subject"] == subject
     with h5py.File(path, "r") as f:
         missing = []

@@ -71,8 +71,8 @@ def test_interactive_wizard_with_scripted_and_bad_answers(tmp_path: Path) -> Non
     assert "cannot start until every item is confirmed" in out
     assert "'maybe' is not one of" in out
     assert "pw_max 20 µs is not above pw_min 25 µs" in out
-    for n in range(1, 5):
-        assert f"Step {n}/4" in out
+    for n in range(1, 6):
+        assert f"Step {n}/5" in out
     assert "calibration of S21 complete" in out
     shown = CliRunner().invoke(app, ["session", "show", "S21", "--sessions", str(tmp_path), "--json"])
     recruitment = json.loads(shown.output)["calibration"]["recruitment"]
@@ -99,7 +99,7 @@ def test_killed_during_recruitment_resumes_there_without_repeating_gravity(tmp_p
     assert proc.stdout is not None
     deadline = time.monotonic() + 300
     for line in proc.stdout:
-        if "Step 3/4" in line or time.monotonic() > deadline:
+        if "Step 4/5" in line or time.monotonic() > deadline:
             break
     time.sleep(2.0)  # well inside the recruitment sequence
     proc.send_signal(signal.SIGKILL)
@@ -113,8 +113,8 @@ def test_killed_during_recruitment_resumes_there_without_repeating_gravity(tmp_p
 
     rerun = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=600, check=False)
     assert rerun.returncode == 0, rerun.stdout[-3000:]
-    assert "done so far: gravity" in rerun.stdout
-    assert "Step 2/4" not in rerun.stdout and "Step 3/4" in rerun.stdout
+    assert "done so far: zero, gravity" in rerun.stdout
+    assert "Step 3/5" not in rerun.stdout and "Step 4/5" in rerun.stdout
     assert _digest(path, "calibration/gravity") == gravity_before
     with h5py.File(path, "r") as f:
         assert f["calibration/torque_map"].attrs["complete"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import signal
@@ -18,6 +19,8 @@ from typer.testing import CliRunner
 from fesexo.cli import app
 from fesexo.cli import operator as operator_cli
 from fesexo.cli.operator import live_line
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.session.store import Session
 from tests.conftest import SUBJECTS
 
 pytestmark = pytest.mark.slow
@@ -180,3 +183,32 @@ def test_a_broken_recruitment_clamp_is_stopped_by_the_subjects_own_pulse_width_c
         assert "pw-limit" in kinds
         details = [d.decode() if isinstance(d, bytes) else d for d in f["events/detail"][()]]
         assert any(limit in d for d in details for limit in limits), details
+
+
+def test_after_a_power_cycle_run_refuses_until_the_joint_is_zeroed_again(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The drive powers up with another origin (its turn count lost): `fesexo run` refuses to arm with
+    the re-zeroing command, records why and writes no trial; re-zeroed, the trial runs."""
+    subject = SUBJECTS[3]
+    sessions = _copy(calibrated, subject, tmp_path)
+    path = sessions / f"{subject}.h5"
+    drawn = SimulatedRig._power_up_offset_rad
+    monkeypatch.setattr(
+        SimulatedRig,
+        "_power_up_offset_rad",
+        staticmethod(lambda protocol, subject_id: drawn(protocol, subject_id) + 2 * math.pi / 9),
+    )
+    args = ["run", "--subject", subject, "--sessions", str(sessions), "--condition", "pd"]
+    refused = CliRunner().invoke(app, args, env={"COLUMNS": "300"})
+    assert refused.exit_code == 4, refused.output
+    assert "refusing to arm" in refused.output
+    assert f"fesexo calibrate --subject {subject} --step zero --redo" in refused.output
+    assert _trials(path) == []
+    events = Session.open(path).events()
+    assert any(kind == "joint-zero" and "refused" in detail for _, kind, detail in events)
+    rezero = ["calibrate", "--subject", subject, "--sessions", str(sessions), "--step", "zero", "--redo"]
+    assert CliRunner().invoke(app, rezero).exit_code == 0
+    ran = CliRunner().invoke(app, args, env={"COLUMNS": "300"})
+    assert ran.exit_code == 0, ran.output[-3000:]
+    assert [(c, s) for c, s, _ in _trials(path)] == [("pd", "complete")]

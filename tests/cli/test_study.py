@@ -37,7 +37,7 @@ def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) ->
     assert [f.stem for f in files] == ["V01", "V02", "V03"]
     for f in files:
         with h5py.File(f, "r") as h:
-            assert sorted(h["calibration"]) == ["gravity", "recruitment", "torque_map"]
+            assert sorted(h["calibration"]) == ["gravity", "recruitment", "torque_map", "zero"]
             statuses = [g.attrs["status"] for g in h["trials"].values()]
             assert statuses.count("complete") == 20
     report = fesexo_cli("report", "--sessions", str(sessions), "--out", str(out), "--json", timeout_s=300)

@@ -39,7 +39,7 @@ class Bench:
 @pytest.fixture
 def bench(protocol: Protocol) -> Iterator[Bench]:
     with SimulatedRig(protocol, "S01") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         sup = supervise(protocol, devices)
         sup.arm(protocol.stimulation.frequency_hz)
         try:
@@ -99,7 +99,10 @@ def test_a_plain_python_can_virtual_bus_on_the_rig_channel_drives_the_motor(prot
             assert reply is not None and reply.arbitration_id == 0 and reply.is_rx
             state = cubemars.decode_reply(bytes(reply.data), cubemars.model(protocol.rig.exo.motor_model))
             assert state.motor_id == motor_id
-            assert state.position_rad == pytest.approx(rig.body.encoder_theta_rad, abs=1e-3)
+            # the drive reports its own shaft: the joint through the mount and its power-up origin
+            assert state.position_rad == pytest.approx(
+                rig.mount.drive_rad(rig.body.encoder_theta_rad), abs=1e-3
+            )
         finally:
             bus.shutdown()
 
@@ -208,7 +211,7 @@ def test_nan_command_trips(bench: Bench) -> None:
 
 def test_current_above_limit_is_refused_at_arming(protocol: Protocol) -> None:
     with SimulatedRig(protocol, "S02") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         sup = supervise(protocol, devices, current_a={"biceps": 0.090, "triceps": 0.060})
         with pytest.raises(SafetyStop, match="current-limit"):
             sup.arm(40.0)
@@ -341,7 +344,7 @@ def test_motor_zeroes_its_torque_when_commands_stop(bench: Bench) -> None:
 
 def _trace(protocol: Protocol) -> list[float]:
     with SimulatedRig(protocol, "S03") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         sup = supervise(protocol, devices)
         st = sup.arm(40.0)
         out = []
@@ -401,7 +404,7 @@ SIGNAL_SCRIPT = textwrap.dedent("""
     from fesexo.safety import Interrupted, supervise
     p = load_protocol()
     with SimulatedRig(p, "S04") as rig:
-        d = open_devices(p, rig)
+        d = open_devices(p, rig, zero=rig.exact_zero)
         sup = supervise(p, d)
         st = sup.arm(40.0)
         with sup.signals():

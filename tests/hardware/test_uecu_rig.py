@@ -35,7 +35,7 @@ def uecu_protocol(default_text: str, tmp_path: Path) -> Protocol:
 @pytest.fixture
 def uecu_bench(uecu_protocol: Protocol) -> Iterator[tuple[SimulatedRig, Devices, Supervisor]]:
     with SimulatedRig(uecu_protocol, "S05") as rig:
-        devices = open_devices(uecu_protocol, rig)
+        devices = open_devices(uecu_protocol, rig, zero=rig.exact_zero)
         assert isinstance(devices.stimulator, UECU)
         sup = supervise(uecu_protocol, devices)
         sup.arm(uecu_protocol.stimulation.frequency_hz)

@@ -36,7 +36,7 @@ def _latencies(protocol: Protocol, commands: int) -> list[float]:
     """Lockstep: send a pulse-width change, step the rig until the device delivers it; the delays."""
     out = []
     with SimulatedRig(protocol, "S31") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             sup = supervise(protocol, devices)
             st = sup.arm(protocol.stimulation.frequency_hz)
@@ -75,7 +75,7 @@ def test_without_the_effect_a_command_acts_at_once(realistic: Protocol) -> None:
 def test_a_device_fault_stops_at_once_and_drops_what_waits(realistic: Protocol) -> None:
     protocol = realistic
     with SimulatedRig(protocol, "S32") as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             sup = supervise(protocol, devices)
             sup.arm(protocol.stimulation.frequency_hz)
@@ -146,7 +146,7 @@ def test_a_compliant_arm_left_alone_comes_to_rest_at_its_resting_angle() -> None
 
 def test_a_safety_stop_stops_the_realistic_stimulator_within_its_latency(realistic: Protocol) -> None:
     with SimulatedRig(realistic, "S35") as rig:
-        devices = open_devices(realistic, rig)
+        devices = open_devices(realistic, rig, zero=rig.exact_zero)
         try:
             sup = supervise(realistic, devices)
             st = sup.arm(realistic.stimulation.frequency_hz)

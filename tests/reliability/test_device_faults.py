@@ -86,8 +86,9 @@ def _run_with_fault(
     model = load_subject_model(Session.open(path, subject), protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
     cm = connected_rig(protocol, subject)
-    sim, _devices, sup = cm.__enter__()
+    sim, devices, sup = cm.__enter__()
     assert sim is not None
+    devices.exo.zero = sim.exact_zero
     sup.arm(protocol.stimulation.frequency_hz)
     rig = ArmedRig(protocol, sup, paced=False)
     rig.move(model.theta_rest_rad, 1.0)
@@ -260,8 +261,9 @@ def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
     subject = SUBJECTS[1]
     model = load_subject_model(Session.open(calibrated[subject][1], subject), protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
-    with connected_rig(protocol, subject, realtime=True) as (sim, _devices, sup):
+    with connected_rig(protocol, subject, realtime=True) as (sim, devices, sup):
         assert sim is not None
+        devices.exo.zero = sim.exact_zero
         sup.arm(protocol.stimulation.frequency_hz)
         rig = ArmedRig(protocol, sup, paced=True)
         with pytest.raises(SafetyStop, match="deadline") as caught:

@@ -21,7 +21,7 @@ from fesexo.protocol import Protocol
 from fesexo.session.store import Session
 from fesexo.workflow.operator import Unattended
 from fesexo.workflow.trials import run_schedule
-from tests.conftest import SUBJECTS
+from tests.conftest import IDEAL_GEARED, SUBJECTS
 
 HOST_MEASUREMENTS = {"solve_time_host"}  # datasets that measure the host, not the experiment
 
@@ -76,7 +76,7 @@ def test_a_simulated_trial_keeps_the_forearms_true_angle_at_its_samples(
     """Ideal body: the forearm is the link, so the truth kept at each sample is the drive's reading to
     within what the wire resolves (the MIT frame's 16-bit position, plus the encoder's step), one
     sample shifted it is not; and the report gives the forearm's RMS error beside the encoder's."""
-    protocol = protocol.derive({"rig.body.effects": []})
+    protocol = protocol.derive(IDEAL_GEARED)
     source = calibrated_ideal[SUBJECTS[1]][1]
     samples = _one_trial(source, tmp_path / "t", protocol, "pd")
     session = Session.open(tmp_path / "t" / source.name, source.stem)

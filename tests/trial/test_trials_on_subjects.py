@@ -21,7 +21,7 @@ from fesexo.trial import solver as solver_module
 from fesexo.trial.model import load_subject_model
 from fesexo.trial.runner import TrialData, run_trial
 from fesexo.trial.trajectory import load_trajectory
-from tests.conftest import SUBJECTS
+from tests.conftest import IDEAL_GEARED, SUBJECTS
 
 CONDITIONS = load_protocol().schedule.conditions  # the paper's four, as the default protocol declares them
 
@@ -35,7 +35,7 @@ def run_conditions(
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
     out = {}
     with SimulatedRig(protocol, subject) as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         sup = supervise(protocol, devices)
         sup.arm(protocol.stimulation.frequency_hz)
         cal = ArmedRig(protocol, sup, paced=False)
@@ -92,7 +92,7 @@ def test_ipopt_and_the_default_solver_track_alike(
     # the host's measured solve times decide when results act (the lockstep model would hide them);
     # the ideal body: the solvers are compared on the plant they both model (on the realistic one the
     # linearized QP and the NLP part further, see the closing note of issue #16)
-    protocol = protocol.derive({"control.mpc_latency.model": "measured", "rig.body.effects": []})
+    protocol = protocol.derive({"control.mpc_latency.model": "measured", **IDEAL_GEARED})
     ipopt = protocol.derive({"control.mpc.solver": "ipopt"})
     path = calibrated_ideal[subject][1]
 
@@ -121,7 +121,7 @@ def test_the_deadline_budget_is_per_trial_and_misses_before_it_do_not_count(
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
     budget = protocol.safety.deadline_miss_budget
     with SimulatedRig(protocol, subject) as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         sup = supervise(protocol, devices)
         sup.arm(protocol.stimulation.frequency_hz)
         cal = ArmedRig(protocol, sup, paced=False)

@@ -50,7 +50,7 @@ def trial_on_rig(protocol: Protocol, condition: str, subject: str = "S09") -> tu
     model = rough_model(protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
     with SimulatedRig(protocol, subject) as rig:
-        devices = open_devices(protocol, rig)
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             sup = supervise(protocol, devices, pw_max_s={m: c.pw_max_s for m, c in model.curves.items()})
             sup.arm(protocol.stimulation.frequency_hz)

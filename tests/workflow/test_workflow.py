@@ -25,9 +25,10 @@ def test_a_calibration_step_runs_from_python_and_says_nothing_on_the_terminal(
 ) -> None:
     operator = Unattended()
     result = calibrate(tmp_path / "W01.h5", "W01", protocol, operator, step="gravity")
-    assert result.ran == ["gravity"] and result.remaining == ["recruitment", "torque-map"]
-    assert result.session.steps_done() == ["gravity"]
-    assert ("step", "Step 1/4: subject details and pre-session checklist") in operator.said
+    assert result.ran == ["zero", "gravity"] and result.remaining == ["recruitment", "torque-map"]
+    assert result.session.steps_done() == ["zero", "gravity"]  # nothing is armed before the zero
+    assert ("step", "Step 1/5: subject details and pre-session checklist") in operator.said
+    assert any("reference posture" in text for _, text in operator.said)
     assert any("checklist" in q for q in operator.asked)  # the checklist was put (and confirmed)
     out = capsys.readouterr()
     assert out.out == "" and out.err == ""

@@ -401,6 +401,12 @@ class Body:
         for m in self.muscles.values():
             m.gain = 1.0 + (self._trial_cv * float(self._rng.standard_normal()) if self.noise else 0.0)
 
+    def place(self, theta_rad: float) -> None:
+        """The operator holds the arm still at this angle (forearm, link and rotor together)."""
+        self.theta_rad = self.link_theta_rad = theta_rad
+        self.theta_dot_rad_s = self.link_theta_dot_rad_s = self._gap_rate_rad_s = self.gap_rad = 0.0
+        self._velocity_window = deque([self._encoder_reading_rad()] * len(self._velocity_window))
+
     def rest(self, duration_s: float, advance_time: bool = True) -> None:
         """The subject rests without stimulation (the exo holds the arm still)."""
         for m in self.muscles.values():

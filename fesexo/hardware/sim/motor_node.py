@@ -23,6 +23,7 @@ import can
 from fesexo.errors import ProtocolError
 from fesexo.hardware import cubemars
 from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply, Special
+from fesexo.hardware.joint import JointZero
 from fesexo.hardware.sim.body import Body, SensorReading
 from fesexo.hardware.sim.stimulator import StimulationOutputs
 from fesexo.hardware.sim.wire import SimulatedCanBus
@@ -56,9 +57,15 @@ class SimulatedMotorNode:
         lock: threading.Lock,
         clock: Callable[[], float] | None = None,
         stamp: Callable[[], float] = time.time,
+        mount: JointZero | None = None,
+        bus: can.BusABC | None = None,
     ) -> None:
         """clock: the rig's wall clock (seconds since the rig started) in real time; None in lockstep.
-        stamp: the clock its replies are timestamped on (the rig's)."""
+        stamp: the clock its replies are timestamped on (the rig's). mount: how the drive sits on the
+        elbow, its transmission and the origin it powered up with (its position at the joint's 0);
+        none: on the joint's axis, powered up at 0. bus: a python-can bus other processes share (a
+        served rig's udp_multicast), whose frames a notifier thread answers; none: the in-process
+        simulated wire, answered inside the sender's send."""
         self.body = body
         self.outputs = outputs
         self.channel = channel
@@ -68,6 +75,7 @@ class SimulatedMotorNode:
         self.lock = lock
         self.clock = clock
         self.lockstep = clock is None
+        self.mount = mount if mount is not None else JointZero(1.0, 1, 0.0, 0.0)
         self.faults = MotorFaults()
         self.serve_stimulator: Callable[[], None] | None = None  # served at each frame (see the rig)
         self.enabled = False
@@ -76,9 +84,17 @@ class SimulatedMotorNode:
         self.last_command_s = 0.0
         self.frames_rejected = 0
         self._frozen: SensorReading | None = None
-        self._bus = SimulatedCanBus(channel, handler=self._on_frame, clock=stamp)
+        self.held_at_rad: float | None = None  # while released, the operator holds the arm here
+        self._notifier: can.Notifier | None = None
+        if bus is None:
+            self._bus: can.BusABC = SimulatedCanBus(channel, handler=self._on_frame, clock=stamp)
+        else:
+            self._bus = bus
+            self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
 
     def stop(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop()
         self._bus.shutdown()
 
     def catch_up(self) -> None:
@@ -98,20 +114,25 @@ class SimulatedMotorNode:
         b = self.body
         if not self.enabled or b.time_s - self.last_command_s > COMMAND_TIMEOUT_S:
             return 0.0
-        sp = self.setpoint
-        theta = b.encoder_theta_rad - self.zero_offset_rad  # the drive's own encoder and estimate
+        sp, mount = self.setpoint, self.mount
+        theta = mount.drive_rad(b.encoder_theta_rad) - self.zero_offset_rad  # its own encoder, estimate
         tau = (
             sp.kp * (sp.position_rad - theta)
-            + sp.kd * (sp.velocity_rad_s - b.drive_velocity_rad_s())
+            + sp.kd * (sp.velocity_rad_s - mount.drive_velocity_rad_s(b.drive_velocity_rad_s()))
             + sp.torque_nm
         )
         limit = self.model.torque_limit_nm  # the motor delivers no more
         return min(max(tau, -limit), limit)
 
     def advance(self) -> None:
-        """One control period of the body with the drive's torque and the stimulator's outputs."""
+        """One control period of the body with the drive's torque and the stimulator's outputs (or,
+        released with an operator holding the arm, a period of the arm held still)."""
+        if self.held_at_rad is not None and not self.enabled:
+            self.body.place(self.held_at_rad)
+            self.body.time_s += self.body.dt_s
+            return
         bi, tri = self.outputs.muscle_outputs(self.body.time_s)
-        self.body.step(self.motor_torque_nm(), bi[0], tri[0], bi[1], tri[1])
+        self.body.step(self.mount.joint_torque_nm(self.motor_torque_nm()), bi[0], tri[0], bi[1], tri[1])
 
     def _reply(self) -> None:
         if self.faults.drop_replies > 0:
@@ -126,11 +147,12 @@ class SimulatedMotorNode:
                 reading.theta_rad + self.faults.jump_rad, reading.theta_dot_rad_s, reading.tau_exo_nm
             )
             self.faults.jump_rad = 0.0
+        mount = self.mount  # the body's joint readings, as the drive's shaft sees them
         reply = MotorReply(
             self.motor_id,
-            reading.theta_rad - self.zero_offset_rad,
-            reading.theta_dot_rad_s,
-            reading.tau_exo_nm,
+            mount.drive_rad(reading.theta_rad) - self.zero_offset_rad,
+            mount.drive_velocity_rad_s(reading.theta_dot_rad_s),
+            mount.drive_torque_nm(reading.tau_exo_nm),
             30,
             self.faults.error_code,
         )
@@ -165,7 +187,7 @@ class SimulatedMotorNode:
                 self.enabled = False
                 self.setpoint = MotorCommand()
             elif frame is Special.ZERO:
-                self.zero_offset_rad = self.body.encoder_theta_rad
+                self.zero_offset_rad = self.mount.drive_rad(self.body.encoder_theta_rad)
             elif isinstance(frame, MotorCommand):
                 self.setpoint = frame
                 self.last_command_s = self.body.time_s

@@ -19,19 +19,24 @@ import time
 from collections.abc import Callable
 from types import TracebackType
 
+import can
 import numpy as np
 
 from fesexo.devices import MOTOR_MODELS, STIMULATOR_MODELS
 from fesexo.dynamics import JointStops
-from fesexo.errors import ConfigError
+from fesexo.errors import ConfigError, DeviceError
+from fesexo.hardware.exo_can import UDP_MULTICAST, bus_config
+from fesexo.hardware.joint import JointZero
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
 from fesexo.hardware.sim.stimulator import PtyDevice, SimulatedRehaStim2, SimulatedUECU, StimulationOutputs
 from fesexo.hardware.sim.subject import VirtualSubject, subject_seed, virtual_subject
+from fesexo.hardware.sim.wire import INTERFACE as SIM_INTERFACE
 from fesexo.hardware.sim.wire import register_channel, unregister_channel
 from fesexo.protocol import Protocol
 
 CLOCKS = ("lockstep", "realtime")
+SHARED_INTERFACE = UDP_MULTICAST  # python-can's interface that processes of one host share
 SWITCH_INTERVAL_S = 0.0002
 KEEPER_PERIOD_S = 0.02  # real time: how often the body is brought up to date when no frame arrives
 _rig_numbers = itertools.count(1)
@@ -47,26 +52,52 @@ class SimulatedRig:
         clock: str = "lockstep",
         noise: bool = True,
         theta0_rad: float | None = None,
+        power_up_offset_rad: float | None = None,
+        shared_can: str | None = None,
+        hold_released_at_reference: bool = False,
     ) -> None:
+        """power_up_offset_rad: where the drive's position origin is at the joint's 0, as it powered
+        up (default: drawn for the subject, the same at every start, as a drive left powered on).
+        shared_can: a udp_multicast group to put the drive on, which other processes can join
+        (default: the in-process simulated wire). hold_released_at_reference: while the drive is
+        released the simulated operator holds the arm at the protocol's reference posture (a rig
+        served to another process, where no one else can put it there for the zeroing step)."""
         if clock not in CLOCKS:
             raise ConfigError(f"unknown clock {clock!r}", hint=f"use one of {', '.join(CLOCKS)}")
         self.protocol = protocol
         self.clock_mode = clock
         effects = protocol.rig.body.effects
         self.subject: VirtualSubject = virtual_subject(subject_id, protocol.rig.cohort_seed, effects)
-        s = protocol.safety
+        s, exo = protocol.safety, protocol.rig.exo
+        if power_up_offset_rad is None:
+            power_up_offset_rad = self._power_up_offset_rad(protocol, subject_id)
+        # the exo the protocol describes: its transmission, and the drive's origin from its power-up
+        self.mount = JointZero(exo.transmission_ratio, exo.direction, 0.0, power_up_offset_rad)
         self.body = Body(
             self.subject,
             dt_s=protocol.control.loop_period_s,
             stops=JointStops(s.joint_min_rad, s.joint_max_rad),
-            torque_limit_nm=MOTOR_MODELS[protocol.rig.exo.motor_model].torque_limit_nm,
+            torque_limit_nm=MOTOR_MODELS[exo.motor_model].torque_limit_nm * exo.transmission_ratio,
             noise=noise,
             theta0_rad=theta0_rad,
             effects=[e for e in effects if e != "stimulator_latency"],  # that one is the stimulator's
         )
-        # a channel of its own, so several rigs in one process never hear each other
-        self.can_channel = f"{protocol.rig.exo.channel}-{os.getpid()}-{next(_rig_numbers)}"
-        register_channel(self.can_channel, self.now)  # a bus opened on the channel stamps the rig's time
+        shared_bus: can.BusABC | None = None
+        if shared_can is None:
+            # a channel of its own, so several rigs in one process never hear each other
+            self.can_interface = SIM_INTERFACE
+            self.can_channel = f"{protocol.rig.exo.channel}-{os.getpid()}-{next(_rig_numbers)}"
+            register_channel(self.can_channel, self.now)  # a bus opened on it stamps the rig's time
+        else:
+            self.can_interface, self.can_channel = SHARED_INTERFACE, shared_can
+            try:
+                shared_bus = can.Bus(**bus_config(SHARED_INTERFACE, shared_can))
+            except (can.CanError, OSError, ValueError, ImportError, DeviceError) as exc:
+                raise ConfigError(
+                    f"cannot open {SHARED_INTERFACE} group {shared_can}: {exc}",
+                    hint="give an IPv4 multicast group (224.0.0.0–239.255.255.255) and optionally a "
+                    "port, e.g. 239.74.163.2 or 239.74.163.2:43114",
+                ) from exc
         self.lock = threading.Lock()
         self.outputs = StimulationOutputs(protocol.rig.stimulator.channels)
         self._t0 = time.monotonic()
@@ -79,7 +110,11 @@ class SimulatedRig:
             self.lock,
             clock=None if clock == "lockstep" else self.now,
             stamp=self.now,
+            mount=self.mount,
+            bus=shared_bus,
         )
+        if hold_released_at_reference:
+            self.motor.held_at_rad = exo.reference_posture_rad
         self.stimulator: PtyDevice
         if protocol.rig.stimulator.kind == "uecu":
             self.stimulator = SimulatedUECU(self.outputs, self.now, self.lock)
@@ -110,6 +145,24 @@ class SimulatedRig:
         lo, hi = device.command_latency_s
         rng = np.random.default_rng(subject_seed(protocol.rig.cohort_seed, subject_id).spawn(2)[1])
         return lambda: float(rng.uniform(lo, hi))
+
+    @staticmethod
+    def _power_up_offset_rad(protocol: Protocol, subject_id: str) -> float:
+        """The drive's position at the joint's 0 after its power-up: anywhere in one turn of its shaft
+        (a rotor encoder loses the turn count), seeded by the subject."""
+        rng = np.random.default_rng(subject_seed(protocol.rig.cohort_seed, subject_id).spawn(3)[2])
+        return float(rng.uniform(-math.pi, math.pi))
+
+    @property
+    def exact_zero(self) -> JointZero:
+        """The joint zero a perfect zeroing would take on this rig (for tests and tools whose subject
+        is not the zeroing step; a session takes its own)."""
+        return self.mount
+
+    def place_arm(self, theta_rad: float) -> None:
+        """The operator moves the relaxed arm to this angle and holds it still (the zeroing posture)."""
+        with self.lock:
+            self.body.place(theta_rad)
 
     @property
     def stimulator_port(self) -> str:
@@ -165,13 +218,15 @@ class SimulatedRig:
         sys.setswitchinterval(self._switch_interval_s)
         self.motor.stop()
         self.stimulator.stop()
-        unregister_channel(self.can_channel)
+        if self.can_interface == SIM_INTERFACE:
+            unregister_channel(self.can_channel)
 
     def describe(self) -> dict[str, str]:
         return {
             "subject": self.subject.subject_id,
             "clock": self.clock_mode,
-            "can": f"virtual:{self.can_channel}",
+            "can_interface": self.can_interface,
+            "can_channel": self.can_channel,
             "stimulator": self.stimulator_port,
             "theta_deg": f"{math.degrees(self.body.theta_rad):.1f}",
         }

@@ -31,6 +31,10 @@ from fesexo.hardware import uecu
 
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
+# Wall time a host may stay silent before the device greets the next one with Init again (assumed:
+# the description has the watchdog stop stimulation, and a device that never greeted again would need
+# a power cycle between two host processes; on the wall clock only, a lockstep host is never gone).
+HOST_GONE_S = 2.0
 SERVE_PERIOD_S = 0.005  # the device thread's housekeeping period
 LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while a lockstep rig's frames serve the device
 REHASTIM2 = STIMULATOR_MODELS["rehastim2"]
@@ -122,6 +126,9 @@ def open_pty() -> tuple[int, str]:
     return master, path
 
 
+LINE_RESET_S = 0.2  # how often the device restores its pty's line settings (see PtyDevice)
+
+
 class PtyDevice:
     """A simulated serial device on the master side of a raw pty, served by its own thread while
     the host waits for it, and by the rig at each motor frame while the host commands the rig."""
@@ -141,6 +148,11 @@ class PtyDevice:
         self._slave_keepalive = os.open(
             self.port, os.O_RDWR | os.O_NOCTTY
         )  # keeps the pty up between clients
+        # A pty keeps the line settings its last client left, and Linux then refuses the next 8E1
+        # client's tcsetattr (EINVAL: pyserial cannot open it a second time). The device puts its
+        # own raw settings back every LINE_RESET_S; data through a pty does not depend on them.
+        self._line_settings = termios.tcgetattr(self._slave_keepalive)
+        self._line_reset_at = 0.0
         self.frames_rejected = 0
         self.frames_overrun = 0
         self.received: list[object] | None = None  # a wire tap: set to a list to keep every host message
@@ -233,6 +245,10 @@ class PtyDevice:
             with self.lock:
                 if not self.serve():
                     return
+            if time.monotonic() - self._line_reset_at > LINE_RESET_S:
+                self._line_reset_at = time.monotonic()
+                if termios.tcgetattr(self._slave_keepalive) != self._line_settings:
+                    termios.tcsetattr(self._slave_keepalive, termios.TCSANOW, self._line_settings)
 
 
 class SimulatedRehaStim2(PtyDevice):
@@ -259,10 +275,12 @@ class SimulatedRehaStim2(PtyDevice):
         self.watchdog_expired = 0
         self._packet = 0
         self._last_init_s = -1e9
+        self._last_host_wall_s = time.monotonic()
         self._reader = sm.FrameReader()
 
     def host_kept_alive(self) -> None:
         self.last_valid_s = self.clock()
+        self._last_host_wall_s = time.monotonic()
 
     def connected(self) -> bool:
         return self.initialised  # until then, Init goes out every 500 ms of wall time
@@ -372,6 +390,8 @@ class SimulatedRehaStim2(PtyDevice):
             self.outputs.halt()
             self.mode_ready = False
             self.watchdog_expired += 1
+        if self.initialised and not self.lockstep and time.monotonic() - self._last_host_wall_s > HOST_GONE_S:
+            self.initialised = False  # the host has gone: wait for the next one
 
     def on_bytes(self, data: bytes) -> None:
         for frame in self._reader.feed(data):
@@ -383,6 +403,7 @@ class SimulatedRehaStim2(PtyDevice):
             if self.faults.silent:
                 continue  # a hung device: it hears nothing, and only its own watchdog stops stimulation
             self.last_valid_s = self.clock()
+            self._last_host_wall_s = time.monotonic()
             if self.received is not None:
                 self.received.append(msg)
             self._handle(msg)

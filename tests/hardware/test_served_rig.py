@@ -1,0 +1,180 @@
+"""A rig in another process, as on hardware: `fesexo rig serve` and the hardware path against it.
+
+The served rig puts its drive on python-can's udp_multicast (which processes of one host share) and
+its stimulator on a pty; `fesexo calibrate` and `fesexo run` reach it with `rig.kind = "hardware"`,
+exactly as they would reach a real rig, the wiring given on their command line. A python-can bus of
+this test on the same group sees the traffic, as `python -m can.viewer` would.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from fesexo.hardware.exo_can import bus_config
+from fesexo.hardware.sim.subject import virtual_subject
+from fesexo.protocol import Protocol
+from fesexo.session.store import Session
+
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
+# A short calibration (fewer angles, shorter holds and rests) so that all of it runs on the wall clock
+# in CI: the served rig answers in real time, so the hardware path cannot fast-forward a rest.
+QUICK = {
+    "calibration.gravity.angles_deg": [-60.0, -40.0, -20.0, 0.0, 15.0],
+    "calibration.gravity.move_s": 1.5,
+    "calibration.gravity.settle_s": 0.5,
+    "calibration.gravity.hold_s": 1.0,
+    "calibration.recruitment.pw_search_start_us": 20,
+    "calibration.recruitment.pw_search_step_us": 10,
+    "calibration.recruitment.pw_search_train_s": 0.3,
+    "calibration.recruitment.pw_search_rest_s": 0.3,
+    "calibration.recruitment.conditioning_s": 0.5,
+    "calibration.recruitment.conditioning_rest_s": 1.0,
+    "calibration.recruitment.impulse_count": 2,
+    "calibration.recruitment.impulse_interval_s": 1.0,
+    "calibration.recruitment.ramp_count": 2,
+    "calibration.recruitment.ramp_up_s": 1.0,
+    "calibration.recruitment.ramp_down_s": 1.0,
+    "calibration.recruitment.ramp_rest_s": 1.0,
+    "calibration.torque_map.rest_before_s": 1.0,
+    "calibration.torque_map.angle_count": 4,
+    "calibration.torque_map.passes": 1,
+    "calibration.torque_map.move_s": 1.5,
+    "calibration.torque_map.settle_s": 0.5,
+    "calibration.torque_map.rest_s": 1.0,
+}
+SUBJECT = "S41"
+
+
+def _cli(*args: str, answers: str = "", timeout_s: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fesexo", *args],
+        input=answers,
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=timeout_s,
+        env={**os.environ, "COLUMNS": "250"},
+    )
+
+
+class Served:
+    def __init__(self, proc: subprocess.Popen[str], group: str, port: str) -> None:
+        self.proc, self.group, self.port = proc, group, port
+
+    def wiring(self) -> list[str]:
+        return [
+            *("--can-interface", "udp_multicast"),
+            *("--can-channel", self.group),
+            *("--stimulator-port", self.port),
+        ]
+
+
+@pytest.fixture
+def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
+    # a port of its own: no other rig's traffic on this host reaches it (see exo_can.bus_config)
+    group = f"239.74.163.2:{random.randint(43200, 43999)}"
+    sim = protocol.derive(QUICK).save(tmp_path / "served.toml")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fesexo", "rig", "serve", "--protocol", str(sim), "--subject", SUBJECT,
+         "--can-channel", group],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "COLUMNS": "400", "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"},
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()
+        match = re.search(r"(/dev/pts/\d+)", first)
+        assert match, first + (proc.stderr.read() if proc.stderr and proc.poll() is not None else "")
+        yield Served(proc, group, match.group(1))
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0 and "stopped" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def _comfort_answers(protocol: Protocol) -> str:
+    """What the served virtual subject would answer to each comfort question of the pulse-width
+    search (the hardware path cannot ask it: a person answers there): yes up to its comfort limit."""
+    subject = virtual_subject(SUBJECT, protocol.rig.cohort_seed, protocol.rig.body.effects)
+    r = protocol.derive(QUICK).calibration.recruitment
+    answers = []
+    for muscle in r.muscles:
+        limit_s = subject.muscles[muscle].comfort_pw_at(protocol.rig.stimulator.current_a[muscle])
+        pw, step = r.pw_search_start_s, r.pw_search_step_s
+        while pw <= min(limit_s, protocol.safety.pulse_width_max_s) + 1e-12:
+            answers.append("y")
+            pw = round((pw + step) * 1e7) / 1e7
+        answers.append("n")
+    return "\n".join(answers) + "\n"
+
+
+def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
+    served: Served, protocol: Protocol, tmp_path: Path
+) -> None:
+    # the client's protocol names a real rig; where its devices are today comes from the command line
+    hardware = protocol.derive(
+        {
+            **QUICK,
+            "rig.kind": "hardware",
+            "rig.exo.interface": "socketcan",
+            "rig.exo.channel": "can0",
+            "rig.stimulator.port": "/dev/ttyUSB0",
+        }
+    ).save(tmp_path / "lab.toml")
+    sessions = tmp_path / "sessions"
+    common = ["--subject", SUBJECT, "--protocol", str(hardware), "--sessions", str(sessions), "--yes"]
+    heard: list[can.Message] = []
+    listener = can.Bus(**bus_config("udp_multicast", served.group))  # what can.viewer would see
+    notifier = can.Notifier(listener, [heard.append])
+    try:
+        # a calibration step (the zero comes first), then the rest: a person answers the comfort
+        # questions on a hardware rig, --yes or not (here: yes to each)
+        gravity = _cli("calibrate", *common, "--step", "gravity", *served.wiring())
+        assert gravity.returncode == 0, gravity.stdout[-3000:] + gravity.stderr[-3000:]
+        assert "joint zeroed at 0°" in gravity.stdout
+        frames_calibrating = len(heard)
+        assert frames_calibrating > 5_000  # 1 kHz command and reply through the gravity holds
+        rest = _cli("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
+        assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
+        assert "calibration of S41 complete" in rest.stdout
+        trial = _cli("run", *common, "--condition", "pd", *served.wiring())
+        assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
+    finally:
+        notifier.stop()
+        listener.shutdown()
+    session = Session.open(sessions / f"{SUBJECT}.h5")
+    (info,) = session.trials()
+    assert info.condition == "pd" and info.status == "complete"
+    # the session keeps the protocol as written: today's wiring is not part of the study
+    assert 'port = "/dev/ttyUSB0"' in session.protocol_text()[0]
+    # the trial tracked on the served body as it does in-process (pd on the cup task: ~1°)
+    assert info.rms_error_deg < 3.0
+    kinds = [kind for _, kind, _ in session.events()]
+    assert "connected" in kinds and "joint-zero" in kinds
+    connected = [d for _, k, d in session.events() if k == "connected"]
+    assert all(f"udp_multicast:{served.group}" in d and served.port in d for d in connected)
+    # the traffic was on the shared group: commands to the drive and its replies
+    ids = {m.arbitration_id for m in heard}
+    assert {0, protocol.rig.exo.motor_id} <= ids
+    assert len(heard) > frames_calibrating + 20_000  # the rest of calibration and a 13 s trial at 1 kHz
+
+
+def test_a_wiring_override_on_a_simulated_rig_is_refused_in_one_line(tmp_path: Path) -> None:
+    done = _cli("rig", "check", "--can-interface", "udp_multicast")
+    assert done.returncode == 2
+    assert "for a hardware rig" in done.stderr and "Traceback" not in done.stderr
