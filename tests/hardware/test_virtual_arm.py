@@ -17,6 +17,7 @@ from fesexo.hardware import sciencemode2 as sm
 from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.hardware.sim.stimulator import SimulatedRehaStim2
 from fesexo.hardware.sim.subject import FULL_EXTENSION_RAD, FULL_FLEXION_RAD, draw_subject, virtual_subject
 from fesexo.hardware.stimulator import RehaStim2
 from fesexo.protocol import Protocol
@@ -32,9 +33,10 @@ def realistic(protocol: Protocol) -> Protocol:
     return protocol.derive({"rig.body.effects": ["stimulator_latency", "compliance"]})
 
 
-def _latencies(protocol: Protocol, commands: int) -> list[float]:
-    """Lockstep: send a pulse-width change, step the rig until the device delivers it; the delays."""
-    out = []
+def _latencies(protocol: Protocol, commands: int) -> tuple[list[float], list[float], float, float]:
+    """Lockstep: send a pulse-width change, step the rig until the device delivers it; the delays,
+    the times of delivery, and the device's pulse train (first pulse, period)."""
+    out, at = [], []
     with SimulatedRig(protocol, "S31") as rig:
         devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
@@ -45,31 +47,52 @@ def _latencies(protocol: Protocol, commands: int) -> list[float]:
                 pw = 30e-6 if i % 2 == 0 else 0.0
                 sup.set_pulse_widths({"biceps": pw, "triceps": 0.0})
                 sent = rig.now()
-                for _ in range(60):
+                for _ in range(80):
                     st = sup.command_torque(max(-8.0, min(8.0, 30.0 * (-0.6 - st.theta_rad))))
                     if math.isclose(rig.outputs.pulse_width_s(channel), pw, abs_tol=1e-12):
                         break
                 out.append(rig.now() - sent)
+                at.append(rig.now())
+            stimulator = rig.stimulator
+            assert isinstance(stimulator, SimulatedRehaStim2) and stimulator.train_start_s is not None
+            train = stimulator.train_start_s, stimulator.train_period_s
             sup.release()
         finally:
             devices.close()
-    return out
+    return out, at, *train
 
 
-def test_a_stimulation_command_acts_after_the_rehastim2s_documented_latency(realistic: Protocol) -> None:
+def _on_the_train(at: list[float], first_s: float, period_s: float, step_s: float) -> bool:
+    """Each delivery is seen within two body periods after one of the train's pulses (the body reads
+    the outputs at its next period, and the rig's clock has moved on by one more when it is seen)."""
+    return all(0.0 <= (t - first_s) % period_s <= 2 * step_s + 1e-9 for t in at)
+
+
+def test_a_stimulation_command_acts_at_the_pulse_after_the_rehastim2s_documented_latency(
+    realistic: Protocol,
+) -> None:
+    """A RehaStim 2 executes a command 10–24 ms after it arrives, and applies a new pulse width at its
+    next pulse: the first command starts the train, each later one waits for the train's pulse."""
     protocol = realistic
-    delays = _latencies(protocol, 60)
+    delays, at, first_s, period_s = _latencies(protocol, 60)
     assert LATENCY_S is not None
     lo, hi = LATENCY_S
-    # the body reads the outputs once a period: a command acts in the first period after its latency
-    assert all(lo <= d <= hi + protocol.control.loop_period_s + 1e-9 for d in delays), delays
-    assert min(delays) < lo + 0.004 and max(delays) > hi - 0.004  # the whole documented range occurs
-    assert _latencies(protocol, 60) == delays  # drawn from the subject's seed: the same every run
+    step_s = protocol.control.loop_period_s
+    assert period_s == pytest.approx(1.0 / protocol.stimulation.frequency_hz)
+    assert all(lo <= d <= hi + period_s + step_s + 1e-9 for d in delays), delays
+    assert _on_the_train(at[1:], first_s, period_s, step_s)
+    assert max(delays) > hi  # the wait for the pulse adds to the latency
+    assert _latencies(protocol, 60) == (delays, at, first_s, period_s)  # lockstep: the same every run
 
 
-def test_without_the_effect_a_command_acts_at_once(realistic: Protocol) -> None:
+def test_without_the_latency_a_command_acts_at_the_next_pulse(realistic: Protocol) -> None:
     ideal = realistic.derive({"rig.body.effects": ["compliance"]})
-    assert set(_latencies(ideal, 6)) == {ideal.control.loop_period_s}  # the next period
+    delays, at, first_s, period_s = _latencies(ideal, 12)
+    step_s = ideal.control.loop_period_s
+    assert delays[0] == pytest.approx(step_s)  # the train starts with the first command
+    assert all(step_s - 1e-9 <= d <= period_s + step_s + 1e-9 for d in delays)
+    assert _on_the_train(at, first_s, period_s, step_s)
+    assert len(set(round(d, 6) for d in delays)) > 1  # where in the train's period a command lands
 
 
 def test_a_device_fault_stops_at_once_and_drops_what_waits(realistic: Protocol) -> None:

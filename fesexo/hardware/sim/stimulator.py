@@ -51,6 +51,8 @@ class StimulationOutputs:
         self._current_a: dict[int, float] = {}
         self._until_s: dict[int, float] = {}  # single pulses end at this time
         self._pending: deque[tuple[float, Callable[[float], None]]] = deque()  # (execute at, change)
+        # executed settings waiting for the pulse they take effect at: (pulse time, channel, pw, current)
+        self._at_pulse: list[tuple[float, int, float, float]] = []
 
     def later(self, at_s: float, change: Callable[[float], None]) -> None:
         """Execute ``change(at_s)`` once the clock reaches ``at_s`` (commands execute in order)."""
@@ -59,26 +61,36 @@ class StimulationOutputs:
         self._pending.append((at_s, change))
 
     def execute_due(self, now_s: float) -> None:
-        """Execute the received commands whose time has come."""
+        """Execute the received commands whose time has come, then the settings whose pulse has."""
         pending = self._pending
         while pending and pending[0][0] <= now_s:
             at_s, change = pending.popleft()
             change(at_s)
+        while self._at_pulse and self._at_pulse[0][0] <= now_s:
+            _, channel, pw_s, current_a = self._at_pulse.pop(0)
+            self.set(channel, pw_s, current_a)
+
+    def set_at_pulse(self, pulse_s: float, channel: int, pw_s: float, current_a: float) -> None:
+        """A setting that takes effect at the pulse at ``pulse_s`` (the device's next one)."""
+        self._at_pulse.append((pulse_s, channel, pw_s, current_a))
 
     def pending_until_s(self) -> float:
         """When the last command received executes (−inf: none waits)."""
         return self._pending[-1][0] if self._pending else -math.inf
 
     def settle(self) -> None:
-        """Execute every received command now (before a rest, whose time jump covers them)."""
+        """Execute every received command now, and apply what waits for a pulse (before a rest,
+        whose time jump covers them)."""
         while self._pending:
             at_s, change = self._pending.popleft()
             change(at_s)
+        self.execute_due(math.inf)
 
     def set(self, channel: int, pw_s: float, current_a: float, until_s: float = float("inf")) -> None:
         self._pw_s[channel], self._current_a[channel], self._until_s[channel] = pw_s, current_a, until_s
 
     def stop_all(self) -> None:
+        self._at_pulse.clear()  # stopping: what waited for a pulse never gets one
         self._pw_s.clear()
         self._current_a.clear()
         self._until_s.clear()
@@ -97,7 +109,7 @@ class StimulationOutputs:
 
     def muscle_outputs(self, now_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
         """((pw_s, current_a) of the biceps, (pw_s, current_a) of the triceps) at this time."""
-        if self._pending:
+        if self._pending or self._at_pulse:
             self.execute_due(now_s)
         return self._output(self._biceps, now_s), self._output(self._triceps, now_s)
 
@@ -271,6 +283,8 @@ class SimulatedRehaStim2(PtyDevice):
         self.initialised = False
         self.active_channels: tuple[int, ...] = ()
         self.mode_ready = False
+        self.train_period_s = pulse_period_s  # the channel list's main interval (InitChannelListMode)
+        self.train_start_s: float | None = None  # when the running pulse train's first pulse was
         self.last_valid_s = clock()
         self.watchdog_expired = 0
         self._packet = 0
@@ -330,6 +344,8 @@ class SimulatedRehaStim2(PtyDevice):
             ok = msg.mode in (0, 1, 2) and msg.active_mask != 0 and msg.main_interval_ms >= 1.0
             self.active_channels = tuple(ch + 1 for ch in range(8) if msg.active_mask >> ch & 1)
             self.mode_ready = ok
+            if ok:  # a new channel list: its train starts with its first StartChannelListMode
+                self.train_period_s, self.train_start_s = msg.main_interval_ms * 1e-3, None
             self._ack(
                 sm.Command.INIT_CHANNEL_LIST_MODE_ACK, sm.AckResult.OK if ok else sm.AckResult.PARAMETER_ERROR
             )
@@ -346,14 +362,20 @@ class SimulatedRehaStim2(PtyDevice):
                     for ch, p in zip(self.active_channels, msg.pulses, strict=True)
                 ]
 
-                def start(_at_s: float) -> None:
+                def start(at_s: float) -> None:
+                    # the first StartChannelListMode starts the train (its first pulse now); each later
+                    # one updates it, and the device applies an update at its next pulse
+                    pulse_s = self._next_pulse_s(at_s)
                     for ch, pw_s, current_a in settings:
-                        self.outputs.set(ch, pw_s, current_a)
+                        if pulse_s <= at_s:
+                            self.outputs.set(ch, pw_s, current_a)
+                        else:
+                            self.outputs.set_at_pulse(pulse_s, ch, pw_s, current_a)
 
                 self._execute(now, start)
                 self._ack(sm.Command.START_CHANNEL_LIST_MODE_ACK, sm.AckResult.OK)
         elif isinstance(msg, sm.StopChannelListMode):
-            self._execute(now, lambda _at_s: self.outputs.stop_all())
+            self._execute(now, self._stop_train)
             self.mode_ready = False
             self._ack(sm.Command.STOP_CHANNEL_LIST_MODE_ACK, sm.AckResult.OK)
         elif isinstance(msg, sm.SinglePulse):
@@ -371,6 +393,20 @@ class SimulatedRehaStim2(PtyDevice):
 
                 self._execute(now, pulse)
                 self._ack(sm.Command.SINGLE_PULSE_ACK, sm.AckResult.OK)
+
+    def _next_pulse_s(self, at_s: float) -> float:
+        """The pulse a setting executed at ``at_s`` takes effect at: the running train's next pulse,
+        or at once if no train runs (it starts now)."""
+        t0, period = self.train_start_s, self.train_period_s
+        if t0 is None:
+            self.train_start_s = at_s
+            return at_s
+        k = math.ceil((at_s - t0) / period - 1e-9)
+        return t0 + k * period
+
+    def _stop_train(self, _at_s: float) -> None:
+        self.outputs.stop_all()
+        self.train_start_s = None
 
     def _execute(self, now_s: float, change: Callable[[float], None]) -> None:
         """A stimulation command, executed after the device's command latency (at once without)."""
