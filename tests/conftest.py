@@ -37,10 +37,12 @@ def write_protocol(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
 SUBJECTS = ["S11", "S12", "S13", "S14", "S15"]  # tuning used S01–S08; these virtual subjects are fresh
 
 
-def fesexo_cli(*args: str, timeout_s: float = 900.0) -> subprocess.CompletedProcess[str]:
-    """`python -m fesexo ARGS` in a fresh process, as an operator runs it (wide terminal, output kept)."""
+def fesexo_cli(*args: str, timeout_s: float = 900.0, answers: str = "") -> subprocess.CompletedProcess[str]:
+    """`python -m fesexo ARGS` in a fresh process, as an operator runs it (wide terminal, output kept;
+    ``answers`` typed at its questions)."""
     return subprocess.run(
         [sys.executable, "-m", "fesexo", *args],
+        input=answers,
         capture_output=True,
         text=True,
         check=False,

@@ -151,12 +151,21 @@ class ArmedRig:
         self._holder.start()
         try:
             yield
-        finally:
-            stop.set()
-            self._holder.join()
-            self._holder = None
-            sys.setswitchinterval(switch)
+        except BaseException as exc:
+            self._stop_holder(stop, switch)
+            failure, self._holder_failure = self._holder_failure, None
+            if failure is not None:
+                exc.add_note(f"the arm's holding had stopped too: {failure}")
+            raise
+        self._stop_holder(stop, switch)
         self._raise_holder_failure()
+
+    def _stop_holder(self, stop: threading.Event, switch_interval_s: float) -> None:
+        stop.set()
+        if self._holder is not None:
+            self._holder.join()
+        self._holder = None
+        sys.setswitchinterval(switch_interval_s)
 
     def when_released(self, path: Path, draw: Callable[[Path], object]) -> Path:
         """A figure for ``path``: on the wall clock it is drawn at released() (drawing holds the GIL

@@ -150,9 +150,10 @@ class ExoDrive:
             )
         return [self._exchange(cubemars.EXIT_MOTOR_MODE).position_rad for _ in range(readings)]
 
-    def enable(self, set_zero: bool = False) -> JointState:
-        """Enter motor mode (and set the drive's current position as its zero only when asked);
-        refused without the joint's zero, since no joint angle or limit could be checked."""
+    def enable(self) -> JointState:
+        """Enter motor mode; refused without the joint's zero, since no joint angle or limit could be
+        checked. (The drive's own Set Zero is never sent: it would move the origin the session's zero
+        was taken from.)"""
         if self.zero is None:
             raise JointZeroError(
                 "the exoskeleton joint has no zero for this drive: refusing to arm",
@@ -160,8 +161,6 @@ class ExoDrive:
             )
         state = self._joint_exchange(cubemars.ENTER_MOTOR_MODE)
         self.enabled = True
-        if set_zero:
-            state = self._joint_exchange(cubemars.SET_ZERO)
         return state
 
     def command(self, cmd: MotorCommand) -> JointState:

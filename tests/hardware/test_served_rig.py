@@ -24,6 +24,7 @@ from fesexo.hardware.exo_can import bus_config
 from fesexo.hardware.sim.subject import virtual_subject
 from fesexo.protocol import Protocol
 from fesexo.session.store import Session
+from tests.conftest import fesexo_cli
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
@@ -54,18 +55,6 @@ QUICK = {
     "calibration.torque_map.rest_s": 1.0,
 }
 SUBJECT = "S41"
-
-
-def _cli(*args: str, answers: str = "", timeout_s: float = 600) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "fesexo", *args],
-        input=answers,
-        capture_output=True,
-        text=True,
-        check=False,
-        timeout=timeout_s,
-        env={**os.environ, "COLUMNS": "250"},
-    )
 
 
 class Served:
@@ -144,15 +133,15 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     try:
         # a calibration step (the zero comes first), then the rest: a person answers the comfort
         # questions on a hardware rig, --yes or not (here: yes to each)
-        gravity = _cli("calibrate", *common, "--step", "gravity", *served.wiring())
+        gravity = fesexo_cli("calibrate", *common, "--step", "gravity", *served.wiring())
         assert gravity.returncode == 0, gravity.stdout[-3000:] + gravity.stderr[-3000:]
         assert "joint zeroed at 0°" in gravity.stdout
         frames_calibrating = len(heard)
         assert frames_calibrating > 5_000  # 1 kHz command and reply through the gravity holds
-        rest = _cli("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
+        rest = fesexo_cli("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
         assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
         assert "calibration of S41 complete" in rest.stdout
-        trial = _cli("run", *common, "--condition", "pd", *served.wiring())
+        trial = fesexo_cli("run", *common, "--condition", "pd", *served.wiring())
         assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
     finally:
         notifier.stop()
@@ -175,6 +164,6 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
 
 
 def test_a_wiring_override_on_a_simulated_rig_is_refused_in_one_line(tmp_path: Path) -> None:
-    done = _cli("rig", "check", "--can-interface", "udp_multicast")
+    done = fesexo_cli("rig", "check", "--can-interface", "udp_multicast")
     assert done.returncode == 2
     assert "for a hardware rig" in done.stderr and "Traceback" not in done.stderr

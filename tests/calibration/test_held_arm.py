@@ -1,0 +1,52 @@
+"""On the wall clock the arm stays held while the workflow works between measurements."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from fesexo.calibration.procedures import ArmedRig
+from fesexo.hardware.connect import open_devices
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.protocol import Protocol
+from fesexo.safety import supervise
+
+pytestmark = pytest.mark.realtime
+
+
+def _drop_while_busy(protocol: Protocol, held: bool, busy_s: float = 0.5) -> float:
+    """Hold the arm at −20°, then do busy_s of other work (with or without held()); how far it fell."""
+    with SimulatedRig(protocol, "S05", clock="realtime", theta0_rad=math.radians(-20.0)) as rig:
+        devices = open_devices(protocol, rig, zero=rig.exact_zero)
+        try:
+            sup = supervise(protocol, devices)
+            sup.arm(protocol.stimulation.frequency_hz)
+            arm = ArmedRig(protocol, sup, paced=True)
+            arm.move(math.radians(-20.0), 0.3)
+            arm.hold(0.3)
+            before = rig.body.theta_rad
+            if held:
+                with arm.held():
+                    time.sleep(busy_s)  # a fit, a durable write, an operator thinking
+                    sum(i * i for i in range(200_000))  # ... some of it holding the interpreter
+            else:
+                time.sleep(busy_s)
+                sum(i * i for i in range(200_000))
+            with rig.lock:
+                rig.motor.catch_up()
+            fell = abs(rig.body.theta_rad - before)
+            assert not sup.tripped
+            sup.release()
+            return fell
+        finally:
+            devices.close()
+
+
+def test_the_arm_stays_held_while_the_workflow_works(protocol: Protocol) -> None:
+    assert _drop_while_busy(protocol, held=True) < math.radians(1.0)
+
+
+def test_without_it_the_drive_times_out_and_the_arm_falls(protocol: Protocol) -> None:
+    assert _drop_while_busy(protocol, held=False) > math.radians(5.0)
