@@ -9,7 +9,9 @@ mid-period. Samples go to preallocated arrays: no disk I/O.
 
 from __future__ import annotations
 
+import gc
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -27,15 +29,52 @@ IdleWork = Callable[[float, JointState], None]
 # SCHED_FIFO priority of a paced loop's thread: above every normal process, below the kernel's
 # interrupt threads (50 on a PREEMPT_RT kernel), which the drivers' I/O depends on
 REALTIME_PRIORITY = 40
+REALTIME_SWITCH_INTERVAL_S = 0.0002  # the GIL switch interval while a paced loop runs
 
 
 @contextmanager
 def realtime_scheduling(priority: int = REALTIME_PRIORITY) -> Iterator[str]:
     """The calling thread under SCHED_FIFO while inside, where allowed; yields what it runs under.
+    Also the interpreter's GIL switch interval at 0.2 ms: another Python thread of the process (a
+    progress bar's refresh, a driver's or a device's thread) hands the GIL back within 0.2 ms, not
+    CPython's default 5 ms (on the hardware path a progress bar alone made the loop miss deadlines).
 
     On a shared 2-core VM this halved the deadline misses of real-time trials and took their p99
     lateness to zero (bench/README.md). Without the permission the loop runs as before, and the
     description says how to grant it."""
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, REALTIME_SWITCH_INTERVAL_S))
+    try:
+        with _fifo(priority) as scheduling:
+            yield scheduling
+    finally:
+        sys.setswitchinterval(switch)
+
+
+@contextmanager
+def _no_collection() -> Iterator[None]:
+    """No garbage collection inside a paced run: a full pass walks the hundreds of thousands of
+    objects the imports built (0.1–0.3 s, which a 1 kHz loop and a drive's command timeout cannot
+    wait). Those are frozen out of every collection once, at the first paced run; the young
+    generations are collected between runs."""
+    if not _FROZEN:
+        gc.collect()
+        gc.freeze()
+        _FROZEN.append(True)
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+_FROZEN: list[bool] = []  # whether _no_collection has frozen the interpreter's objects yet
+
+
+@contextmanager
+def _fifo(priority: int) -> Iterator[str]:
     try:
         policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -121,7 +160,7 @@ class ControlLoop:
             raise RuntimeError("the rig must be armed before the loop runs")
         if not self.paced:
             return self._run(n, rec, state, torque, pulses, after)
-        with realtime_scheduling() as self.scheduling:
+        with realtime_scheduling() as self.scheduling, _no_collection():
             return self._run(n, rec, state, torque, pulses, after)
 
     def _run(self, n: int, rec: Recording, state: JointState, torque: TorqueLaw, pulses: PulseLaw | None,

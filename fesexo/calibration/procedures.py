@@ -5,7 +5,6 @@ into models. Everything passes through the supervisor via the control loop.
 
 from __future__ import annotations
 
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -32,7 +31,6 @@ def _no_progress(_fraction: float) -> None:
 
 HELD_AT_SETPOINT_RAD = 0.01  # an arm this close to the hold's set-point is held there (see held)
 KEEP_SEGMENT_S = 0.02  # the holding thread's segments (see ArmedRig.held): how long a measurement may wait
-SWITCH_INTERVAL_S = 0.0002  # GIL switch interval while a thread holds the arm beside the workflow's work
 REST_SETTLE_S = 0.1  # held with stimulation off before a lockstep rest jumps ahead
 
 
@@ -63,7 +61,8 @@ class ArmedRig:
         self._holder: threading.Thread | None = None  # see held()
         self._holder_failure: BaseException | None = None
         self._turn = threading.Lock()
-        self._main_wants = threading.Event()
+        self._main_idle = threading.Event()  # set while the workflow runs no segment (see held)
+        self._main_idle.set()
         self._after_release: list[Callable[[], object]] = []
 
     def _torque(self, reference: Callable[[float], float]) -> Callable[[float, JointState], float]:
@@ -80,13 +79,13 @@ class ArmedRig:
         if self._holder is None:
             yield
             return
-        self._main_wants.set()
+        self._main_idle.clear()
         try:
             with self._turn:
                 self._raise_holder_failure()
                 yield
         finally:
-            self._main_wants.clear()
+            self._main_idle.set()
 
     def move(self, target_rad: float, duration_s: float) -> Recording:
         """Minimum-jerk move from where the joint is now (another controller may have moved it)."""
@@ -132,11 +131,11 @@ class ArmedRig:
         def keep() -> None:
             try:
                 while not stop.is_set():
-                    if self._main_wants.is_set():
-                        stop.wait(self.period_s)
-                        continue
+                    # blocks (without the GIL) while the workflow runs a segment: a thread that woke to
+                    # poll would take the GIL from the loop every period
+                    self._main_idle.wait()
                     with self._turn:
-                        if not self._main_wants.is_set() and not stop.is_set():
+                        if self._main_idle.is_set() and not stop.is_set():
                             supervisor.only_holding = True
                             try:
                                 self._segment(KEEP_SEGMENT_S, _silence)
@@ -145,27 +144,25 @@ class ArmedRig:
             except BaseException as exc:  # handed to the workflow's thread, which raises it
                 self._holder_failure = exc
 
-        switch = sys.getswitchinterval()
-        sys.setswitchinterval(SWITCH_INTERVAL_S)  # the holding thread gets the GIL within 0.2 ms
         self._holder = threading.Thread(target=keep, name="fesexo-hold", daemon=True)
         self._holder.start()
         try:
             yield
         except BaseException as exc:
-            self._stop_holder(stop, switch)
+            self._stop_holder(stop)
             failure, self._holder_failure = self._holder_failure, None
             if failure is not None:
                 exc.add_note(f"the arm's holding had stopped too: {failure}")
             raise
-        self._stop_holder(stop, switch)
+        self._stop_holder(stop)
         self._raise_holder_failure()
 
-    def _stop_holder(self, stop: threading.Event, switch_interval_s: float) -> None:
+    def _stop_holder(self, stop: threading.Event) -> None:
         stop.set()
+        self._main_idle.set()
         if self._holder is not None:
             self._holder.join()
         self._holder = None
-        sys.setswitchinterval(switch_interval_s)
 
     def when_released(self, path: Path, draw: Callable[[Path], object]) -> Path:
         """A figure for ``path``: on the wall clock it is drawn at released() (drawing holds the GIL

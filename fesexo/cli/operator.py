@@ -78,13 +78,15 @@ class RichOperator:
 
     @contextmanager
     def progress(self, description: str) -> Iterator[ProgressCallback]:
+        # drawn when the work reports progress (between a rig's segments), never by a refresh thread
+        # of its own: a thread that takes the GIL makes a 1 kHz loop late on the wall clock
         with Progress(
             TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-            TimeElapsedColumn(), console=console,
+            TimeElapsedColumn(), console=console, auto_refresh=False,
         ) as bar:  # fmt: skip
             task = bar.add_task(description, total=1.0)
-            yield lambda fraction: bar.update(task, completed=fraction)
-            bar.update(task, completed=1.0)
+            yield lambda fraction: bar.update(task, completed=fraction, refresh=True)
+            bar.update(task, completed=1.0, refresh=True)
 
     @contextmanager
     def trial_view(self, header: str) -> Iterator[SampleView | None]:

@@ -190,7 +190,7 @@ def serve(
         info, exo = rig.describe(), protocol.rig.exo
         bus = bus_config(info["can_interface"], info["can_channel"])
         viewer_args = f"-i {bus['interface']} -c {bus['channel']}" + (
-            f" --port {bus['port']}" if "port" in bus else ""
+            f" --bus-kwargs port={bus['port']}" if "port" in bus else ""
         )
         console.print(
             f"simulated rig up: subject {info['subject']}, stimulator [bold]{info['stimulator']}[/] "

@@ -61,6 +61,12 @@ class Served:
     def __init__(self, proc: subprocess.Popen[str], group: str, port: str) -> None:
         self.proc, self.group, self.port = proc, group, port
 
+    @property
+    def viewer_args(self) -> list[str]:
+        """python-can's tools' arguments for the served channel (as `rig serve` prints them)."""
+        bus = bus_config("udp_multicast", self.group)
+        return ["-i", "udp_multicast", "-c", bus["channel"], "--bus-kwargs", f"port={bus['port']}"]
+
     def wiring(self) -> list[str]:
         return [
             *("--can-interface", "udp_multicast"),
@@ -141,8 +147,21 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
         rest = fesexo_cli("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
         assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
         assert "calibration of S41 complete" in rest.stdout
+        # python-can's own logger on the channel, as the served rig says to watch it
+        logged = tmp_path / "trial.asc"
+        logger = subprocess.Popen(
+            [sys.executable, "-m", "can.logger", *served.viewer_args, "-f", str(logged)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        checked = fesexo_cli("rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
+        assert checked.returncode == 0, checked.stdout[-3000:] + checked.stderr[-3000:]
+        assert "held" in checked.stdout and "acknowledged" in checked.stdout
         trial = fesexo_cli("run", *common, "--condition", "pd", *served.wiring())
         assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
+        logger.send_signal(signal.SIGINT)
+        logger.communicate(timeout=15)
     finally:
         notifier.stop()
         listener.shutdown()
@@ -161,6 +180,8 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     ids = {m.arbitration_id for m in heard}
     assert {0, protocol.rig.exo.motor_id} <= ids
     assert len(heard) > frames_calibrating + 20_000  # the rest of calibration and a 13 s trial at 1 kHz
+    logged_frames = sum(1 for _ in can.ASCReader(str(logged)))
+    assert logged_frames > 20_000  # the rig check and the trial, as can.logger saw them
 
 
 def test_a_wiring_override_on_a_simulated_rig_is_refused_in_one_line(tmp_path: Path) -> None:
