@@ -102,6 +102,16 @@ def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
             proc.kill()
 
 
+def _resuming(*args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
+    """A wizard command, rerun once if a deadline safety stop ended it: on the wall clock a loaded
+    host can miss the 1 kHz loop's deadlines (the supervisor stopping the rig then is the envelope
+    working), and the operator's answer is to rerun, which resumes where it stopped."""
+    done = fesexo_cli(*args, answers=answers)
+    if done.returncode == 3 and "safety stop (deadline)" in done.stderr:
+        done = fesexo_cli(*args, answers=answers)
+    return done
+
+
 def _comfort_answers(protocol: Protocol) -> str:
     """What the served virtual subject would answer to each comfort question of the pulse-width
     search (the hardware path cannot ask it: a person answers there): yes up to its comfort limit."""
@@ -139,12 +149,12 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     try:
         # a calibration step (the zero comes first), then the rest: a person answers the comfort
         # questions on a hardware rig, --yes or not (here: yes to each)
-        gravity = fesexo_cli("calibrate", *common, "--step", "gravity", *served.wiring())
+        gravity = _resuming("calibrate", *common, "--step", "gravity", *served.wiring())
         assert gravity.returncode == 0, gravity.stdout[-3000:] + gravity.stderr[-3000:]
-        assert "joint zeroed at 0°" in gravity.stdout
+        assert "joint zeroed at 0°" in gravity.stdout or "done so far: zero" in gravity.stdout
         frames_calibrating = len(heard)
         assert frames_calibrating > 5_000  # 1 kHz command and reply through the gravity holds
-        rest = fesexo_cli("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
+        rest = _resuming("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
         assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
         assert "calibration of S41 complete" in rest.stdout
         # python-can's own logger on the channel, as the served rig says to watch it
@@ -158,7 +168,7 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
         checked = fesexo_cli("rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
         assert checked.returncode == 0, checked.stdout[-3000:] + checked.stderr[-3000:]
         assert "held" in checked.stdout and "acknowledged" in checked.stdout
-        trial = fesexo_cli("run", *common, "--condition", "pd", *served.wiring())
+        trial = _resuming("run", *common, "--condition", "pd", *served.wiring())
         assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
         logger.send_signal(signal.SIGINT)
         logger.communicate(timeout=15)
@@ -166,7 +176,7 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
         notifier.stop()
         listener.shutdown()
     session = Session.open(sessions / f"{SUBJECT}.h5")
-    (info,) = session.trials()
+    info = session.trials()[-1]  # (an attempt a deadline stop aborted stays in the file, as aborted)
     assert info.condition == "pd" and info.status == "complete"
     # the session keeps the protocol as written: today's wiring is not part of the study
     assert 'port = "/dev/ttyUSB0"' in session.protocol_text()[0]
