@@ -57,10 +57,7 @@ def _no_collection() -> Iterator[None]:
     objects the imports built (0.1–0.3 s, which a 1 kHz loop and a drive's command timeout cannot
     wait). Those are frozen out of every collection once, at the first paced run; the young
     generations are collected between runs."""
-    if not _FROZEN:
-        gc.collect()
-        gc.freeze()
-        _FROZEN.append(True)
+    freeze_interpreter()
     enabled = gc.isenabled()
     gc.disable()
     try:
@@ -70,7 +67,17 @@ def _no_collection() -> Iterator[None]:
             gc.enable()
 
 
-_FROZEN: list[bool] = []  # whether _no_collection has frozen the interpreter's objects yet
+_FROZEN: list[bool] = []  # whether freeze_interpreter has run in this process
+
+
+def freeze_interpreter() -> None:
+    """Collect once and freeze what the process holds out of every later collection (idempotent). It
+    takes up to a second in a large process: a workflow does it before it arms a wall-clock rig, when
+    no drive waits for a command."""
+    if not _FROZEN:
+        gc.collect()
+        gc.freeze()
+        _FROZEN.append(True)
 
 
 @contextmanager

@@ -12,6 +12,7 @@ from fesexo.hardware.exo_can import ExoDrive
 from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.trace import WireTrace
+from fesexo.loop import freeze_interpreter
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor, supervise
 
@@ -38,6 +39,8 @@ def connected_rig(
             )
         devices = open_devices(protocol, sim, wiring=wiring)
         stack.callback(devices.close)
+        if sim is None or realtime:
+            freeze_interpreter()  # the wall clock's loops collect no garbage: its long pass runs now
         pw_max_s, current_a = ceilings if ceilings is not None else (None, None)
         supervisor = supervise(protocol, devices, pw_max_s=pw_max_s, subject_current_a=current_a)
         if sim is None:

@@ -10,6 +10,7 @@ import pytest
 from fesexo.calibration.procedures import ArmedRig
 from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.loop import freeze_interpreter
 from fesexo.protocol import Protocol
 from fesexo.safety import supervise
 
@@ -22,9 +23,10 @@ def _drop_while_busy(protocol: Protocol, held: bool, busy_s: float = 0.5) -> flo
         devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             sup = supervise(protocol, devices)
+            freeze_interpreter()  # before arming, as connected_rig does on the wall clock
             sup.arm(protocol.stimulation.frequency_hz)
             arm = ArmedRig(protocol, sup, paced=True)
-            arm.move(math.radians(-20.0), 0.3)
+            arm.move(math.radians(-20.0), 1.0)  # from wherever the released arm has come to
             arm.hold(0.3)
             before = rig.body.theta_rad
             if held:
