@@ -21,16 +21,12 @@ from rich.console import Console
 from rich.table import Table
 
 from fesexo import __version__
-from fesexo.calibration.procedures import ArmedRig
 from fesexo.protocol import Protocol, load_protocol
-from fesexo.session.store import Session, session_path
-from fesexo.trial.model import load_subject_model
-from fesexo.trial.runner import TrialData, run_trial
-from fesexo.trial.trajectory import load_trajectory
+from fesexo.session.store import STEPS, Session, session_path
+from fesexo.trial.runner import TrialData
 from fesexo.workflow.calibrate import calibrate
 from fesexo.workflow.operator import Unattended
-from fesexo.workflow.rig import connected_rig
-from fesexo.workflow.zeroing import check_session_zero
+from fesexo.workflow.trials import lone_trial
 
 BENCH = Path(__file__).resolve().parent
 WORK = BENCH / ".work"  # calibrated sessions reused between runs (gitignored)
@@ -58,7 +54,7 @@ def calibrated(protocol: Protocol, subject: str = SUBJECT) -> Path:
     path = session_path(WORK, subject)
     if path.exists():
         session = Session.open(path, subject)
-        fresh = session.protocol_sha256 == protocol.sha256 and len(session.steps_done()) == 3
+        fresh = session.protocol_sha256 == protocol.sha256 and set(session.steps_done()) >= set(STEPS)
         if fresh:
             return path
         path.unlink()
@@ -78,19 +74,7 @@ def run_one_trial(
 ) -> TrialData:
     """One full trial on the simulated rig, as `fesexo run` runs it (without writing it)."""
     path = calibrated(load_protocol(protocol.path), subject)
-    model = load_subject_model(Session.open(path, subject), protocol)
-    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
-    with connected_rig(protocol, subject, realtime) as (sim, devices, sup):
-        check_session_zero(Session.open(path, subject), protocol, devices, sup, sim, Unattended())
-        sup.arm(protocol.stimulation.frequency_hz)
-        rig = ArmedRig(protocol, sup, paced=realtime)
-        rig.move(model.theta_rest_rad, 2.0)
-        rig.hold(0.5)
-        if sim is not None:
-            sim.body.start_trial()
-        data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
-        sup.release()
-    return data
+    return lone_trial(Session.open(path, subject), protocol, condition, realtime)
 
 
 def percentiles_ms(values_s: np.ndarray) -> dict[str, float]:

@@ -3,7 +3,8 @@
 The protocol's horizon and sampling time; lockstep simulated rig, so every solver sees the same
 subject and the same trajectory. "Solve time" is the whole controller call (linearization,
 discretization, argument packing, solve). Tracking figures beside each solver show what a faster
-solver costs in accuracy (target: default p99 ≤ 1 ms, ≥ 5× faster than IPOPT's p99, RMS within 5 %).
+solver costs in accuracy (target: default p99 ≤ 1 ms, ≥ 5× faster than IPOPT's p99, RMS within 5 %),
+and the delay-aware shared control's solve on the same trial (its own horizon: target p99 ≤ 1 ms).
 It also times the hand-over of a request to the wall clock's worker process (`ProcessSolver.submit`,
 which the 1 kHz loop calls and which must not wait for the solve: target p99 ≤ 0.2 ms).
 
@@ -17,11 +18,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import functools
 import time
 
 import numpy as np
 
 from bench.common import percentiles_ms, run_one_trial, save, table, with_solver
+from fesexo.control.mpc import LinearMPC
 from fesexo.dynamics import PlantParams
 from fesexo.protocol import MPC_SOLVERS, MPCSettings, load_protocol
 from fesexo.trial.solver import ProcessSolver
@@ -32,13 +35,17 @@ HANDOVER_P99_MAX_MS = 0.2
 def handover(settings: MPCSettings, requests: int = 300) -> dict[str, float]:
     """Wall time of ProcessSolver.submit, the loop's only call into the worker per MPC tick."""
     n = settings.horizon
-    solver = ProcessSolver(PlantParams(0.1, 2.5, -0.7, 0.18, 0.039), settings, with_fes=True)
+    solver = ProcessSolver(
+        functools.partial(LinearMPC, PlantParams(0.1, 2.5, -0.7, 0.18, 0.039), settings, True)
+    )
     times = []
     try:
         while not solver.ready():
             time.sleep(0.01)
         for k in range(requests):
-            request = (-0.7, 0.1, np.full(n + 1, -0.5), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9))
+            request = LinearMPC.pack(
+                -0.7, 0.1, np.full(n + 1, -0.5), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9)
+            )
             start = time.perf_counter()
             solver.submit(k, request)
             times.append(time.perf_counter() - start)
@@ -83,12 +90,25 @@ def main() -> dict[str, object]:
         ["solver", "median ms", "p99 ms", "max ms", "IPOPT p99 / p99", "RMS °", "RMS / IPOPT", "τ_exo² N²m²"],
         rows,
     )
+    # the delay-aware shared control (its own horizon and weights, the default solver), beside the paper's
+    aware = run_one_trial(protocol, "mpc-fes-da")
+    aware_solves = aware.solve_time_host[aware.solve_time > 0]
+    delay_aware = {**percentiles_ms(aware_solves), "rms_error_deg": aware.rms_error_deg,
+                   "mean_sq_tau_exo_nm2": aware.mean_sq_tau_exo, "status": aware.status}  # fmt: skip
+    ahead_ms = protocol.conditions["mpc-fes-da"].params.get("horizon_ms", c.horizon * c.sample_time_s * 1e3)
+    table(
+        f"delay-aware mpc-fes-da ({ahead_ms:g} ms ahead) beside mpc-fes (N = {c.horizon}), {default}",
+        ["condition", "median ms", "p99 ms", "max ms", "RMS °", "τ_exo² N²m²"],
+        [[name, r["median_ms"], r["p99_ms"], r["max_ms"], r["rms_error_deg"], r["mean_sq_tau_exo_nm2"]]
+         for name, r in (("mpc-fes", results[default]), ("mpc-fes-da", delay_aware))],
+    )  # fmt: skip
     d = results[default]
     verdict = {
         "default": default,
         "default_p99_le_1ms": d["p99_ms"] <= 1.0,
         "default_5x_faster_than_ipopt_p99": ipopt["p99_ms"] / d["p99_ms"] >= 5.0,
         "tracking_within_5pct_of_ipopt": abs(d["rms_error_deg"] / ipopt["rms_error_deg"] - 1.0) <= 0.05,
+        "delay_aware_p99_le_1ms": delay_aware["p99_ms"] <= 1.0,
     }
     hand = handover(c)
     table("hand-over of a request to the worker process", ["", "median ms", "p99 ms", "max ms"],
@@ -99,6 +119,7 @@ def main() -> dict[str, object]:
         "horizon": c.horizon,
         "sample_time_s": c.sample_time_s,
         "solvers": results,
+        "delay_aware": delay_aware,
         "handover": hand,
         "targets": verdict,
     }

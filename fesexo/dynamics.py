@@ -9,6 +9,7 @@ controllers (CasADi symbols, linearization). Only the math namespace passed in d
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from functools import cached_property
 from types import SimpleNamespace
@@ -16,6 +17,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import expm
 
 FRICTION_TANH_GAIN = 10.0  # s/rad: sharpness of the smooth Coulomb friction term
 
@@ -147,3 +149,58 @@ def linearize(p: PlantParams, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray,
     """Numeric A, B of the model about (x, u)."""
     a, b = casadi_linearization(p)(x, u)
     return np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+
+
+def activation_zoh(time_to_peak_s: float, dt_s: float) -> tuple[list[list[float]], list[float]]:
+    """The muscle's activation dynamics H(s) = ω²/(s + ω)², ω = 1/T_p (docs/method.md §3), discretized
+    exactly for an input held over dt_s: [a, ȧ]ₖ₊₁ = A [a, ȧ]ₖ + B uₖ, as Python floats."""
+    w = 1.0 / time_to_peak_s
+    m = np.zeros((3, 3))
+    m[:2, :2] = [[0.0, 1.0], [-w * w, -2.0 * w]]
+    m[1, 2] = w * w
+    e = expm(m * dt_s)
+    return e[:2, :2].tolist(), e[:2, 2].tolist()
+
+
+@dataclass(frozen=True)
+class MuscleDynamics:
+    """A muscle's calibrated response to stimulation: transport delay and twitch time-to-peak (s)."""
+
+    delay_s: float
+    time_to_peak_s: float
+
+
+class Activation:
+    """One muscle's activation through its transport delay and twitch dynamics (docs/method.md §3),
+    stepped once a period on Python floats: the simulator's truth and the controllers' model."""
+
+    def __init__(self, dynamics: MuscleDynamics, dt_s: float) -> None:
+        self.dynamics = dynamics
+        self.dt_s = dt_s
+        self.delay_samples = max(1, round(dynamics.delay_s / dt_s))  # a response after the command
+        self._line: deque[float] = deque([0.0] * self.delay_samples)
+        a_zoh, b_zoh = activation_zoh(dynamics.time_to_peak_s, dt_s)
+        (self._a11, self._a12), (self._a21, self._a22) = a_zoh
+        self._b1, self._b2 = b_zoh
+        self.activation = 0.0
+        self.rate_per_s = 0.0
+
+    def step(self, commanded: float) -> float:
+        """One period with ``commanded`` as the stimulation's activation now; the activation after it."""
+        self._line.append(commanded)
+        u = self._line.popleft()
+        a, r = self.activation, self.rate_per_s
+        self.activation = self._a11 * a + self._a12 * r + self._b1 * u
+        self.rate_per_s = self._a21 * a + self._a22 * r + self._b2 * u
+        return self.activation
+
+    def settle(self, value: float) -> None:
+        """As if ``value`` had been commanded for ever (a filter started at its input's first value)."""
+        self._line = deque([value] * self.delay_samples)
+        self.activation, self.rate_per_s = value, 0.0
+
+    def in_flight(self, every: int, count: int) -> list[float]:
+        """The commands that will reach the muscle at the next ``count`` instants ``every`` periods
+        apart (the oldest first); past the delay line, the latest command."""
+        line, last = self._line, self._line[-1]
+        return [line[i * every] if i * every < len(line) else last for i in range(count)]

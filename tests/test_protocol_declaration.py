@@ -190,7 +190,7 @@ def test_values_reach_the_code_in_si(protocol: Any) -> None:
     assert protocol.safety.current_max_a == pytest.approx(0.070)
     assert protocol.safety.deadline_miss_threshold_s == pytest.approx(1e-3)
     assert protocol.safety.soft_limit_stiffness_nm_per_rad == pytest.approx(0.5 * 180 / math.pi)
-    assert protocol.control.mpc.error_threshold_rad == pytest.approx(math.radians(3.0))
+    assert protocol.control.mpc.error_threshold_rad == pytest.approx(math.radians(1.0))
 
 
 KEYS = [row.key for row in setting_rows(load_protocol())]

@@ -95,6 +95,6 @@ def test_trial_samples_are_stored_compressed_and_read_back_identical(tmp_path: P
     write_trial(session, 1, 0, data, [])
     arrays = session.trial_arrays()["01"]
     for name, values in arrays.items():
-        assert np.array_equal(values, getattr(data, name)), name  # lossless
+        assert np.array_equal(values, getattr(data, name), equal_nan=True), name  # lossless
     with h5py.File(tmp_path / "C01.h5", "r") as f:  # plain h5py reads it; long series are compressed
         assert f["trials/01/theta"].compression == "gzip" and f["trials/01/theta"].shuffle

@@ -8,6 +8,7 @@ each subject (calibration against the hidden truth: gravity gain, θ_rest, activ
 recruitment curve, time to peak, torque map). Prints a Markdown table and writes the numbers as JSON.
 
     python tools/ablation.py --subjects 10 --out ablation      # about 4 minutes per body on 2 cores
+    python tools/ablation.py --only all --conditions pd pd-fes mpc mpc-fes mpc-fes-da --out DIR
 """
 
 from __future__ import annotations
@@ -74,10 +75,15 @@ def calibration_errors(sessions: Path, subjects: list[str]) -> dict[str, float]:
     return {k: float(np.max(v)) for k, v in rows.items()}
 
 
-def run_body(name: str, effects: list[str], subjects: int, out: Path, reuse: bool) -> dict[str, Any]:
+def run_body(
+    name: str, effects: list[str], subjects: int, out: Path, reuse: bool, conditions: list[str] | None = None
+) -> dict[str, Any]:
     folder = out / name
     folder.mkdir(parents=True, exist_ok=True)
-    protocol_file = load_protocol().derive({"rig.body.effects": effects}).save(folder / "protocol.toml")
+    changes: dict[str, Any] = {"rig.body.effects": effects}
+    if conditions:
+        changes["schedule.conditions"] = conditions
+    protocol_file = load_protocol().derive(changes).save(folder / "protocol.toml")
     sessions = folder / "sessions"
     study = ["--subjects", str(subjects), "--sessions", str(sessions), "--protocol", str(protocol_file)]
     if not (reuse and sessions.exists()):
@@ -95,7 +101,18 @@ def run_body(name: str, effects: list[str], subjects: int, out: Path, reuse: boo
             "normalized_sq_tau_exo": group["normalized_sq_tau_exo"]["per_condition"][condition]["mean"],
             "rms_error_deg": group["rms_error_deg"]["per_condition"][condition]["mean"],
             "rms_error_forearm_deg": group["rms_error_forearm_deg"]["per_condition"][condition]["mean"],
+            "opposing_share": group.get("opposing_share", {})
+            .get("per_condition", {})
+            .get(condition, {})
+            .get("mean"),
         }
+    result["per_subject"] = {
+        s["subject"]: {
+            c: {k: v[k] for k in ("mean_sq_tau_exo_nm2", "rms_error_deg", "opposing_share")}
+            for c, v in s["conditions"].items()
+        }
+        for s in report["subjects"]
+    }
     ids = [s["subject"] for s in report["subjects"]]
     shown = [json.loads(fesexo("session", "show", s, "--sessions", str(sessions), "--json")) for s in ids]
     result["aborted_trials"] = sum(t["status"] == "aborted" for summary in shown for t in summary["trials"])
@@ -107,15 +124,17 @@ def run_body(name: str, effects: list[str], subjects: int, out: Path, reuse: boo
 def markdown(results: dict[str, dict[str, Any]]) -> str:
     conditions = list(next(iter(results.values()))["conditions"])
     calibration = ["M %", "θ_rest °", "static N·m", "activation", "T_p %", "max torque %"]
-    head = ["body", *[f"{c} τ² (N²m²) / norm. / RMS encoder / forearm (°)" for c in conditions],
-            "aborted", "not calibrated", *calibration]  # fmt: skip
+    measures = "τ² (N²m²) / norm. / RMS encoder / forearm (°) / exo against FES"
+    head = ["body", *[f"{c} {measures}" for c in conditions], "aborted", "not calibrated", *calibration]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for name, r in results.items():
         cells = [name]
         for c in conditions:
             v = r["conditions"][c]
             sq, norm, rms = v["mean_sq_tau_exo_nm2"], v["normalized_sq_tau_exo"], v["rms_error_deg"]
-            cells.append(f"{sq:.3f} / {norm:.2f} / {rms:.3f} / {v['rms_error_forearm_deg']:.3f}")
+            opposing = v.get("opposing_share")
+            against = "" if opposing is None else f" / {100 * opposing:.0f} %"
+            cells.append(f"{sq:.3f} / {norm:.2f} / {rms:.3f} / {v['rms_error_forearm_deg']:.3f}{against}")
         e = r["calibration_max_error"]
         cells += [str(r["aborted_trials"]), ", ".join(r["calibration_failed"]) or "—"]
         formats = {"gravity_gain_pct": ".1f", "theta_rest_deg": ".2f", "static_torque_nm": ".2f",
@@ -131,13 +150,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("ablation"))
     parser.add_argument("--only", nargs="*", help="run only these bodies (ideal, an effect, all)")
     parser.add_argument("--reuse", action="store_true", help="summarize a body's existing sessions again")
+    parser.add_argument(
+        "--conditions", nargs="*", help="the declared conditions to schedule (default: the protocol's)"
+    )
     args = parser.parse_args(argv)
     results = {}
     for name, effects in bodies().items():
         if args.only and name not in args.only:
             continue
         print(f"{name}: {effects or 'ideal body'} …", file=sys.stderr, flush=True)
-        results[name] = run_body(name, effects, args.subjects, args.out, args.reuse)
+        results[name] = run_body(name, effects, args.subjects, args.out, args.reuse, args.conditions)
     (args.out / "ablation.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(markdown(results))
     return 0

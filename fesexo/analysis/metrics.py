@@ -41,6 +41,9 @@ class TrialOutcome:
     curves: TrialCurves
     # a simulated trial's RMS of the forearm's own angle − θ_d (the encoder sees the exo's link)
     rms_error_forearm_deg: float = math.nan
+    # the share of task samples where the exo torque opposes the FES torque delivered (both above
+    # OPPOSING_MIN_NM): the simulator's truth, else the controller's own estimate, else NaN
+    opposing_share: float = math.nan
 
 
 @dataclass
@@ -64,13 +67,32 @@ class SubjectResults:
         values = [t.rms_error_deg for t in self.trials if t.condition == condition]
         return float(np.mean(values)) if values else math.nan
 
+    def opposing_share(self, condition: str) -> float:
+        """Mean over the condition's complete trials (NaN if any lacks it: no FES known there)."""
+        values = [t.opposing_share for t in self.trials if t.condition == condition]
+        return float(np.mean(values)) if values and all(math.isfinite(v) for v in values) else math.nan
+
     def rms_error_forearm_deg(self, condition: str) -> float:
         """The simulator's truth: NaN unless every complete trial of the condition recorded it."""
         values = [t.rms_error_forearm_deg for t in self.trials if t.condition == condition]
         return float(np.mean(values)) if values and all(math.isfinite(v) for v in values) else math.nan
 
 
-TRIAL_ARRAYS = ("phase", "t", "theta", "theta_d", "tau_exo", "tau_fes_est")  # what the outcomes read
+TRIAL_ARRAYS = ("phase", "t", "theta", "theta_d", "tau_exo", "tau_fes_est", "tau_fes_delivered_est")
+OPPOSING_MIN_NM = 0.05  # below this either torque counts as none
+
+
+def opposing_share(tau_exo_nm: np.ndarray, tau_fes_nm: np.ndarray) -> float:
+    """The share of samples where exo and FES torque push against each other, both above
+    OPPOSING_MIN_NM (the exo undoing what the muscles deliver); NaN where FES is not known."""
+    if not np.isfinite(tau_fes_nm).all() or tau_fes_nm.size == 0:
+        return math.nan
+    against = (
+        (tau_exo_nm * tau_fes_nm < 0)
+        & (np.abs(tau_exo_nm) > OPPOSING_MIN_NM)
+        & (np.abs(tau_fes_nm) > OPPOSING_MIN_NM)
+    )
+    return float(np.mean(against))
 
 
 def trial_outcome(number: str, condition: str, samples: dict[str, np.ndarray]) -> TrialOutcome:
@@ -81,12 +103,15 @@ def trial_outcome(number: str, condition: str, samples: dict[str, np.ndarray]) -
             f"trial {number} has no samples of the task phase",
             hint="the trial is damaged; rerun it (fesexo run resumes the schedule)",
         )
-    t, theta, theta_d, tau_exo, tau_fes = (samples[k][task] for k in TRIAL_ARRAYS[1:])
+    t, theta, theta_d, tau_exo, tau_fes, delivered = (samples[k][task] for k in TRIAL_ARRAYS[1:])
     rms_deg = math.degrees(float(np.sqrt(np.mean((theta - theta_d) ** 2))))
     grid = np.arange(0.0, t[-1] - t[0] + 1e-9, CURVE_STEP_S)
     rel = t - t[0]
     curves = TrialCurves(*(np.interp(grid, rel, x) for x in (theta, theta_d, tau_exo, tau_fes)))
-    return TrialOutcome(number, condition, rms_deg, float(np.mean(tau_exo**2)), curves)
+    return TrialOutcome(
+        number, condition, rms_deg, float(np.mean(tau_exo**2)), curves,
+        opposing_share=opposing_share(tau_exo, delivered),
+    )  # fmt: skip
 
 
 def read_subject(path: Path) -> SubjectResults:
@@ -104,12 +129,17 @@ def read_subject(path: Path) -> SubjectResults:
                 results.aborted[info.condition] = results.aborted.get(info.condition, 0) + 1
                 continue
             outcome = trial_outcome(info.number, info.condition, samples[info.number])
-            forearm = truth.get(info.number, {}).get("theta_forearm")
-            if forearm is not None:
-                task = samples[info.number]["phase"] == PHASE_TASK
-                error = forearm[task] - samples[info.number]["theta_d"][task]
+            hidden = truth.get(info.number, {})
+            task = samples[info.number]["phase"] == PHASE_TASK
+            if "theta_forearm" in hidden:
+                error = hidden["theta_forearm"][task] - samples[info.number]["theta_d"][task]
                 outcome = replace(
                     outcome, rms_error_forearm_deg=math.degrees(float(np.sqrt(np.mean(error**2))))
+                )
+            if "tau_biceps" in hidden:
+                fes = hidden["tau_biceps"][task] + hidden["tau_triceps"][task]
+                outcome = replace(
+                    outcome, opposing_share=opposing_share(samples[info.number]["tau_exo"][task], fes)
                 )
             results.trials.append(outcome)
         return results

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fesexo.analysis import stats
-from fesexo.analysis.metrics import SubjectResults, read_subject
+from fesexo.analysis.metrics import OPPOSING_MIN_NM, SubjectResults, read_subject
 from fesexo.errors import SessionError
 
 MEASURES = {"mean_sq_tau_exo_nm2": "N^2*m^2", "rms_error_deg": "deg"}
@@ -135,6 +135,8 @@ def to_json(report: Report) -> dict[str, Any]:
                             "rms_error_deg": s.rms_error_deg(c),
                             # simulated sessions: the forearm's own tracking (the simulator's truth)
                             "rms_error_forearm_deg": s.rms_error_forearm_deg(c),
+                            # exo against the FES delivered (truth if simulated, else the estimate)
+                            "opposing_share": s.opposing_share(c),
                         }
                     )
                     for c in design.names
@@ -154,6 +156,13 @@ def to_json(report: Report) -> dict[str, Any]:
         group["rms_error_forearm_deg"] = {  # descriptive: the simulator's truth, not a measurement
             "unit": "deg (forearm, simulator's truth)",
             "per_condition": {c: clean(stats.as_dict(stats.summarize(v))) for c, v in forearm.items()},
+        }
+    opposing = {c: [s.opposing_share(c) for s in report.included] for c in design.names}
+    known = {c: v for c, v in opposing.items() if v and all(math.isfinite(x) for x in v)}
+    if report.group and known:
+        group["opposing_share"] = {  # descriptive: where the FES torque delivered is known
+            "unit": f"1 (share of task samples, both torques above {OPPOSING_MIN_NM} N·m)",
+            "per_condition": {c: clean(stats.as_dict(stats.summarize(v))) for c, v in known.items()},
         }
     if report.normalized:
         group["normalized_sq_tau_exo"] = {

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
-from fesexo.dynamics import PlantParams
+from fesexo.dynamics import MuscleDynamics, PlantParams
 from fesexo.protocol import Condition, Control
 
 FLAG_SOLVER_FAILED = 1
@@ -46,6 +46,12 @@ class TrialLog(Protocol):
     def skipped(self, k: int) -> None:
         """The planning tick at sample k was skipped (the previous solve was still running)."""
 
+    def cost_shift(self, k: int, shift: float) -> None:
+        """From sample k the MPC's input cost has shifted this far (0 … 1) toward the exo."""
+
+    def fes_estimate(self, k: int, delivered_nm: float, gain_biceps: float, gain_triceps: float) -> None:
+        """At sample k the controller estimates this FES torque delivered and these gains on R(θ)."""
+
 
 @dataclass(frozen=True)
 class TrialSetup:
@@ -59,6 +65,8 @@ class TrialSetup:
     paced: bool  # wall clock (a real rig) or lockstep (the simulated rig as fast as it goes)
     log: TrialLog
     seed: int = 0  # this trial's own seed (from the subject and the schedule slot), for any draws
+    # each muscle's calibrated response to stimulation (transport delay, twitch time-to-peak)
+    muscles: Mapping[str, MuscleDynamics] = field(default_factory=dict)
 
     @property
     def params(self) -> Mapping[str, Any]:
@@ -76,6 +84,9 @@ class Sample:
     r_biceps_nm: float  # what each muscle can give at the measured angle (calibrated map)
     r_triceps_nm: float
     fes_tick: bool  # the FES demand returned now is allocated and sent to the stimulator
+    tau_exo_nm: float = 0.0  # the exo torque the drive reports (what the last command delivered)
+    alpha_biceps: float = 0.0  # the activations being stimulated (allocated at the last FES update)
+    alpha_triceps: float = 0.0
 
 
 class Controller(ABC):
@@ -97,6 +108,11 @@ class Controller(ABC):
     def command(self, sample: Sample) -> tuple[float, float]:
         """(exo torque N·m, FES torque demand N·m) for this sample; the demand is ignored in a
         condition without FES."""
+
+    def fes_gain(self) -> tuple[float, float]:
+        """The gains (biceps, triceps) by which the allocation scales the calibrated R(θ) at each FES
+        update: a controller that estimates what FES delivers returns its estimate. Default: 1, 1."""
+        return 1.0, 1.0
 
     def wait_ready(self, hold: Callable[[], None]) -> None:  # noqa: B027 - optional hook
         """Before the trial: return once ready, calling ``hold`` (holds the arm ~50 ms) meanwhile."""

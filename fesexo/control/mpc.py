@@ -45,6 +45,8 @@ class MPCResult:
     solve_time_s: float  # the host's computation time of this solve
     success: bool
     latency_s: float = math.nan  # from the request to the sample the result takes effect at
+    cost_shift: float = 0.0  # how far the input cost has shifted toward the exo (0 … 1)
+    alpha: tuple[float, float] | None = None  # activations to command now (biceps, triceps), if planned
 
 
 def _expm(m: ca.SX, order: int = 10, squarings: int = 4) -> ca.SX:
@@ -59,7 +61,33 @@ def _expm(m: ca.SX, order: int = 10, squarings: int = 4) -> ca.SX:
     return total
 
 
-def _solver_for(s: MPCSettings, problem: dict[str, Any]) -> ca.Function:
+def discretized_plant(plant: PlantParams, x: ca.SX, u: ca.SX, ts: float) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """The plant linearized about (x, u) and discretized exactly over ts (zero-order hold):
+    x⁺ = Ad x + Bd u + cd, with x = [θ, θ̇] and u = [τ_exo, τ_fes]."""
+    a, b = casadi_linearization(plant)(x, u)
+    c = casadi_dynamics(plant)(x, u) - ca.mtimes(a, x) - ca.mtimes(b, u)
+    m = ca.SX.zeros(5, 5)
+    m[0:2, 0:2], m[0:2, 2:4], m[0:2, 4] = a, b, c
+    ed = _expm(m * ts)
+    return ed[0:2, 0:2], ed[0:2, 2:4], ed[0:2, 4]
+
+
+class CostShift:
+    """The paper's shift of the input cost toward the exo when tracking gets worse (docs/method.md §5):
+    0 while the error stays under the threshold, rising to 1 at twice it, followed at the set rate."""
+
+    def __init__(self, settings: MPCSettings) -> None:
+        self.threshold_rad = settings.error_threshold_rad
+        self.rate = min(1.0, settings.r_m_shift_rate * settings.sample_time_s)
+        self.value = 0.0
+
+    def update(self, error_rad: float) -> float:
+        target = min(1.0, max(0.0, abs(error_rad) / self.threshold_rad - 1.0))
+        self.value += self.rate * (target - self.value)
+        return self.value
+
+
+def solver_for(s: MPCSettings, problem: dict[str, Any]) -> ca.Function:
     """The protocol's solver on the horizon QP (IPOPT and the SQP treat it as an NLP)."""
     if s.solver == "ipopt":
         opts = {
@@ -93,17 +121,17 @@ class LinearMPC:
     with_fes: bool
     _u_prev: np.ndarray = field(default_factory=lambda: np.zeros(2))
     _e: float = 0.0
-    _shift: float = 0.0
     _warm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         s, n = self.settings, self.settings.horizon
         nx, nu = _NX, _NU
+        self._shift = CostShift(s)
         # dense solvers take the condensed QP, sparse ones the multiple-shooting QP
         self._nzx = 0 if s.solver in CONDENSED_SOLVERS else (n + 1) * nx
         self._n, self._nz = n, self._nzx + n * nu
         qp, qp_constraints = self._qp(s, n)
-        self._solver = _solver_for(s, qp)
+        self._solver = solver_for(s, qp)
         self._ng = int(qp["g"].shape[0])
         # packed input: x (2), e, u_prev (2), r_exo, θ_d (n+1), θ̇_d (n+1), lo (n), hi (n), warm (nz)
         self._nw = 6 + 2 * (n + 1) + 2 * n + self._nz
@@ -169,14 +197,8 @@ class LinearMPC:
         th_d, thd_d = w[6 : 7 + n], w[7 + n : 8 + 2 * n]
         lo, hi = w[8 + 2 * n : 8 + 3 * n], w[8 + 3 * n : 8 + 4 * n]
         warm = w[8 + 4 * n :]
-        a, b = casadi_linearization(self.plant)(x_now, u_prev)
-        c = casadi_dynamics(self.plant)(x_now, u_prev) - ca.mtimes(a, x_now) - ca.mtimes(b, u_prev)
-        m = ca.SX.zeros(5, 5)
-        m[0:2, 0:2], m[0:2, 2:4], m[0:2, 4] = a, b, c
-        ed = _expm(m * s.sample_time_s)
-        p = ca.vertcat(
-            x_now, e, u_prev, ca.vec(ed[0:2, 0:2]), ca.vec(ed[0:2, 2:4]), ed[0:2, 4], th_d, thd_d, r_exo
-        )
+        ad, bd, cd = discretized_plant(self.plant, x_now, u_prev, s.sample_time_s)
+        p = ca.vertcat(x_now, e, u_prev, ca.vec(ad), ca.vec(bd), cd, th_d, thd_d, r_exo)
         tau_max = s.tau_exo_max_nm
         if self.with_fes:
             fes_lo, fes_hi = ca.fmin(lo, 0.0), ca.fmax(hi, 0.0)
@@ -188,7 +210,28 @@ class LinearMPC:
         return p, lbz, ubz, warm
 
     def reset(self) -> None:
-        self._u_prev, self._e, self._shift, self._warm = np.zeros(2), 0.0, 0.0, None
+        self._u_prev, self._e, self._warm = np.zeros(2), 0.0, None
+        self._shift.value = 0.0
+
+    @staticmethod
+    def pack(
+        theta_rad: float,
+        theta_dot_rad_s: float,
+        theta_d: np.ndarray,
+        theta_dot_d: np.ndarray,
+        fes_lo_nm: np.ndarray,
+        fes_hi_nm: np.ndarray,
+    ) -> np.ndarray:
+        """A request as one float vector (what a solver's worker process is sent)."""
+        return np.concatenate([[theta_rad, theta_dot_rad_s], theta_d, theta_dot_d, fes_lo_nm, fes_hi_nm])
+
+    def solve_packed(self, request: np.ndarray) -> MPCResult:
+        n1 = self._n + 1
+        v = request
+        return self.solve(
+            float(v[0]), float(v[1]), v[2 : 2 + n1], v[2 + n1 : 2 + 2 * n1],
+            v[2 + 2 * n1 : 1 + 3 * n1], v[1 + 3 * n1 :],
+        )  # fmt: skip
 
     def solve(
         self,
@@ -203,10 +246,8 @@ class LinearMPC:
         start = time.perf_counter()
         s, n = self.settings, self._n
         self._e = s.forgetting_factor * self._e + s.sample_time_s * (theta_rad - float(theta_d[0]))
-        error = abs(theta_rad - float(theta_d[0]))
-        over = 1.0 if error > s.error_threshold_rad else 0.0
-        self._shift += min(1.0, s.r_m_shift_rate * s.sample_time_s) * (over - self._shift)
-        r_exo = s.r_m_exo * (1.0 - self._shift) + s.r_m_fes * self._shift if self.with_fes else 0.0
+        shift = self._shift.update(theta_rad - float(theta_d[0]))
+        r_exo = s.r_m_exo * (1.0 - shift) + s.r_m_fes * shift if self.with_fes else 0.0
         w = np.empty(self._nw)
         w[0:6] = theta_rad, theta_dot_rad_s, self._e, self._u_prev[0], self._u_prev[1], r_exo
         w[6 : 7 + n], w[7 + n : 8 + 2 * n] = theta_d, theta_dot_d
@@ -218,4 +259,4 @@ class LinearMPC:
         if not np.all(np.isfinite(self._warm)):
             self._warm = None
         self._u_prev = np.nan_to_num(u0)
-        return MPCResult(float(u0[0]), float(u0[1]), time.perf_counter() - start, success)
+        return MPCResult(float(u0[0]), float(u0[1]), time.perf_counter() - start, success, cost_shift=shift)

@@ -103,7 +103,9 @@ class Protocol:
                     raise _unknown_key(self.path, ".".join(tables[: i + 1]), tables[:i])
                 table = table[name]
             declared = section_model(ProtocolFile, tuple(tables))
-            known = key in table or (declared is not None and key in keys_of(declared))
+            # a condition's params are the controller's own (it checks them), any key may be set
+            params = len(tables) == 3 and tables[0] == "conditions" and tables[2] == "params"
+            known = params or key in table or (declared is not None and key in keys_of(declared))
             if not isinstance(table, MutableMapping) or not known:
                 raise _unknown_key(self.path, dotted, tables)
             table[key] = value

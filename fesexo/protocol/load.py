@@ -61,7 +61,9 @@ def scheduled_conditions(text: str, path: Path) -> tuple[Condition, ...]:
         if declared is not None
         else {c.name: c for c in FORMAT_1_CONDITIONS}
     )
-    names = schedule.listed if schedule.listed is not None else tuple(named)
+    names = (
+        schedule.listed if schedule.listed is not None else tuple(n for n, c in named.items() if c.scheduled)
+    )
     return tuple(c for c in named.values() if c.name in names)
 
 

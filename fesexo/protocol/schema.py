@@ -218,6 +218,11 @@ class Condition(Section):
     fes: Flag = setting("whether FES shares the work (the controller's FES demand is stimulated)")
     label: str = setting("how tables and figures name it (default: the condition's name)", default="")
     compare_with: str | None = setting("another condition this one is tested against", default=None)
+    scheduled: Flag = setting(
+        "whether sessions run it when schedule.conditions does not list them (false: declared only, "
+        "for a protocol that lists it)",
+        default=True,
+    )
     params: dict[str, Any] = setting("the controller's own parameters (it checks them)", default_factory=dict)
     _name: str = PrivateAttr(default="")
 
@@ -607,7 +612,7 @@ class ProtocolFile(Section):
         """What relates fields of different sections, or a field to a device's documented limits."""
         context = info.context or {}
         check_conditions(self.conditions, self.format_version, self.schedule)
-        self.schedule._declared = tuple(self.declared)
+        self.schedule._declared = tuple(n for n, c in self.declared.items() if c.scheduled)
         if self.schedule.rest_after_trial > self.schedule.trial_count:
             raise Problem(
                 "schedule.rest_after_trial",

@@ -241,9 +241,17 @@ TRIAL_DATASETS: dict[str, str] = {  # the per-sample datasets of a trial, with t
     "flags": "",
     "late": "s",
     "solve_time_host": "s",  # the host's computation time of that plan (host-dependent)
+    "cost_shift": "",  # how far the MPC's input cost has shifted toward the exo (0 … 1; NaN: no MPC)
+    "tau_fes_delivered_est": "N*m",  # the FES torque the controller estimates delivered (NaN: none)
+    "fes_gain_biceps": "",  # the controller's online gain on the calibrated R(θ) (NaN: none)
+    "fes_gain_triceps": "",
 }
 TRUTH_DATASETS: dict[str, str] = {  # a simulated trial's truth at its samples (never read by a controller)
     "theta_forearm": "rad",  # the forearm's own angle (the encoder sees the exo's link)
+    "tau_biceps": "N*m",  # the torque each muscle delivers at the elbow (biceps ≥ 0, triceps ≤ 0)
+    "tau_triceps": "N*m",
+    "torque_scale_biceps": "",  # its strength against its fresh self: fatigue × drift × potentiation
+    "torque_scale_triceps": "",
 }
 SAMPLE_COLUMNS = {  # trials_frame(per="sample"): column -> (dataset, unit)
     "t_s": ("t", "s"),
@@ -260,6 +268,10 @@ SAMPLE_COLUMNS = {  # trials_frame(per="sample"): column -> (dataset, unit)
     "flags": ("flags", ""),
     "late_s": ("late", "s"),
     "solve_time_host_s": ("solve_time_host", "s"),
+    "cost_shift": ("cost_shift", ""),
+    "tau_fes_delivered_est_nm": ("tau_fes_delivered_est", "N·m"),
+    "fes_gain_biceps": ("fes_gain_biceps", ""),
+    "fes_gain_triceps": ("fes_gain_triceps", ""),
 }
 Event = tuple[float, str, str]  # (rig time s, kind, detail)
 

@@ -3,13 +3,20 @@ linearized MPC (docs/method.md §5), each with or without FES as its condition s
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
+from fesexo.control.delay_mpc import DelayAwareMPC, PlanRequest, delay_steps
+from fesexo.control.fes_estimate import EstimatorSettings, FesGainEstimator
 from fesexo.control.interface import Controller, Sample, TrialSetup
+from fesexo.control.mpc import LinearMPC, MPCResult
 from fesexo.control.pd import FesProportional, PDController
-from fesexo.trial.solver import InlineSolver, LatencyModel, ProcessSolver, Request, wait_ready
+from fesexo.dynamics import Activation
+from fesexo.protocol import MPCSettings
+from fesexo.trial.solver import InlineSolver, LatencyModel, PlannerFactory, ProcessSolver, wait_ready
 
 
 class PD(Controller):
@@ -31,57 +38,50 @@ class PD(Controller):
         return tau, self._tau_fes
 
 
-class MPC(Controller):
-    """The MPC solves every T_s; its solution takes effect only once its solve time has passed on the
-    rig clock (in lockstep that many simulated periods later, on the wall clock when the worker
-    process answers), so computation delay is part of the experiment; a tick that finds the solver
-    busy is skipped and logged."""
+class _Planned(Controller):
+    """An MPC's scheduling: it solves every T_s and its solution takes effect only once its solve time
+    has passed on the rig clock (in lockstep that many simulated periods later, on the wall clock when
+    the worker process answers), so computation delay is part of the experiment; a tick that finds
+    the solver busy is skipped and logged."""
 
-    def __init__(self, setup: TrialSetup) -> None:
+    def __init__(self, setup: TrialSetup, factory: PlannerFactory, settings: MPCSettings) -> None:
         super().__init__(setup)
-        c, fes = setup.control, setup.condition.fes
+        c = setup.control
         dt = c.loop_period_s
         # wall clock: the solver runs in its own process so the loop never waits for it
         self._solver: InlineSolver | ProcessSolver = (
-            ProcessSolver(setup.plant, c.mpc, fes)
+            ProcessSolver(factory)
             if setup.paced
-            else InlineSolver(setup.plant, c.mpc, fes, dt, LatencyModel(c.mpc_latency, setup.seed))
+            else InlineSolver(factory(), dt, LatencyModel(c.mpc_latency, setup.seed))
         )
-        ref = setup.reference
-        self._n = len(ref.t_s)
-        self._every = max(1, round(c.mpc.sample_time_s / dt))
-        self._ahead = np.minimum(np.arange(c.mpc.horizon + 1) * self._every, self._n - 1)
-        self._ref = ref
-        self._request: Request | None = None  # this sample's request, submitted after its command
+        self._n = len(setup.reference.t_s)
+        self._every = max(1, round(settings.sample_time_s / dt))
+        self._ahead = np.arange(settings.horizon + 1) * self._every
+        self._request: np.ndarray | None = None  # this sample's request, submitted after its command
         self._asked_k = 0
-        self._tau_exo, self._tau_fes = 0.0, 0.0
 
     def wait_ready(self, hold: Callable[[], None]) -> None:
         if isinstance(self._solver, ProcessSolver):
             wait_ready(self._solver, hold)
 
-    def command(self, sample: Sample) -> tuple[float, float]:
+    def plan(self, sample: Sample) -> MPCResult | None:
+        """The result that takes effect at this sample, if one does; at an MPC tick, ask for the next."""
         k, log = sample.k, self.setup.log
         result = self._solver.poll(k)
         if result is not None:
             log.solve(self._asked_k, result.latency_s, result.solve_time_s, result.success)
-            self._tau_exo, self._tau_fes = result.tau_exo_nm, result.tau_fes_nm
+            log.cost_shift(k, result.cost_shift)
         if k % self._every == 0:
             if self._solver.busy():
                 log.skipped(k)  # the previous solve is still running: skip this tick
             else:
-                idx = np.minimum(k + self._ahead, self._n - 1)
-                ref = self._ref
-                self._request = (
-                    sample.theta_rad,
-                    sample.theta_dot_rad_s,
-                    ref.theta_d_rad[idx],
-                    ref.theta_dot_d_rad_s[idx],
-                    ref.r_triceps_nm[idx[1:]],
-                    ref.r_biceps_nm[idx[1:]],
-                )
+                self._request = self.request(sample, np.minimum(k + self._ahead, self._n - 1))
                 self._asked_k = k
-        return self._tau_exo, self._tau_fes
+        return result
+
+    def request(self, sample: Sample, ahead: np.ndarray) -> np.ndarray:
+        """The packed request of this MPC tick; ``ahead``: the sample indices of the horizon."""
+        raise NotImplementedError
 
     def after_command(self, k: int) -> None:
         """Once this sample's torque is out: hand the solver the request taken at its start."""
@@ -91,3 +91,134 @@ class MPC(Controller):
 
     def close(self) -> None:
         self._solver.close()
+
+
+class MPC(_Planned):
+    """The paper's linearized MPC (docs/method.md §5), with FES planned as an instantaneous torque."""
+
+    def __init__(self, setup: TrialSetup) -> None:
+        c = setup.control
+        factory = functools.partial(LinearMPC, setup.plant, c.mpc, with_fes=setup.condition.fes)
+        super().__init__(setup, factory, c.mpc)
+        self._tau_exo, self._tau_fes = 0.0, 0.0
+
+    def request(self, sample: Sample, ahead: np.ndarray) -> np.ndarray:
+        ref = self.setup.reference
+        return LinearMPC.pack(
+            sample.theta_rad,
+            sample.theta_dot_rad_s,
+            ref.theta_d_rad[ahead],
+            ref.theta_dot_d_rad_s[ahead],
+            ref.r_triceps_nm[ahead[1:]],
+            ref.r_biceps_nm[ahead[1:]],
+        )
+
+    def command(self, sample: Sample) -> tuple[float, float]:
+        result = self.plan(sample)
+        if result is not None:
+            self._tau_exo, self._tau_fes = result.tau_exo_nm, result.tau_fes_nm
+        return self._tau_exo, self._tau_fes
+
+
+# the delay-aware MPC's own parameters ([conditions.NAME.params]); weights default to [control.mpc]
+DELAY_AWARE_WEIGHTS = ("r_m_exo", "r_m_fes", "r_du_exo", "r_du_fes", "q_theta", "p_integral")
+DELAY_AWARE_PARAMS = (
+    *DELAY_AWARE_WEIGHTS,
+    "horizon_ms",
+    "sample_time_ms",
+    "error_threshold_deg",
+    "estimate_gain",
+    "gain_forgetting_s",
+)
+
+
+class DelayAwareMPCController(_Planned):
+    """Shared control that knows FES is slow (fesexo.control.delay_mpc): the prediction carries each
+    muscle's calibrated delay and twitch response from the stimulation already commanded, and an
+    online estimate of what FES delivers (fesexo.control.fes_estimate) scales the calibrated R(θ) in
+    the plan and in the allocation. Weights default to [control.mpc]; ``params`` may set them
+    (DELAY_AWARE_WEIGHTS), the error threshold of the cost shift, the estimator's memory
+    (``gain_forgetting_s``) or turn the estimate off (``estimate_gain = false``)."""
+
+    def __init__(self, setup: TrialSetup) -> None:
+        c, params = setup.control, setup.params
+        changes: dict[str, Any] = {k: float(params[k]) for k in DELAY_AWARE_WEIGHTS if k in params}
+        if "sample_time_ms" in params:
+            changes["sample_time_s"] = float(params["sample_time_ms"]) / 1e3
+        if "horizon_ms" in params:
+            step_s = changes.get("sample_time_s", c.mpc.sample_time_s)
+            changes["horizon"] = max(2, round(float(params["horizon_ms"]) / 1e3 / step_s))
+        if "error_threshold_deg" in params:
+            changes["error_threshold_rad"] = float(np.radians(params["error_threshold_deg"]))
+        settings = c.mpc.model_copy(update=changes)
+        dynamics = (setup.muscles["biceps"], setup.muscles["triceps"])
+        # each planned activation held over one FES update (it is sent at most that often)
+        block = max(1, round(c.fes_update_period_s / settings.sample_time_s))
+        super().__init__(
+            setup, functools.partial(DelayAwareMPC, setup.plant, settings, dynamics, block), settings
+        )
+        dt = c.loop_period_s
+        self._models = tuple(Activation(d, dt) for d in dynamics)
+        self._delays = delay_steps(dynamics, settings)
+        forgetting = float(params.get("gain_forgetting_s", EstimatorSettings.forgetting_time_s))
+        self._estimator = (
+            FesGainEstimator(setup.plant, dt, EstimatorSettings(forgetting_time_s=forgetting))
+            if params.get("estimate_gain", True)
+            else None
+        )
+        self._gains = (1.0, 1.0)
+        self._commanded = (0.0, 0.0)
+        self._tau_exo, self._alpha = 0.0, (0.0, 0.0)
+
+    @classmethod
+    def check_params(cls, params: Mapping[str, Any]) -> None:
+        unknown = sorted(set(params) - set(DELAY_AWARE_PARAMS))
+        if unknown:
+            raise ValueError(f"takes no parameter {unknown[0]!r} (known: {', '.join(DELAY_AWARE_PARAMS)})")
+        for key, value in params.items():
+            if key == "estimate_gain":
+                if not isinstance(value, bool):
+                    raise ValueError("estimate_gain must be true or false")
+            elif isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"{key} must be a number above 0 (given: {value!r})")
+            elif key == "sample_time_ms" and not 1.0 <= value <= 100.0:
+                raise ValueError(f"sample_time_ms must be 1 to 100 (given: {value!r})")
+            elif key == "horizon_ms" and not 20.0 <= value <= 2000.0:
+                raise ValueError(f"horizon_ms must be 20 to 2000 (given: {value!r})")
+
+    def fes_gain(self) -> tuple[float, float]:
+        return self._gains
+
+    def request(self, sample: Sample, ahead: np.ndarray) -> np.ndarray:
+        ref, g = self.setup.reference, self._gains
+        every, now = self._every, ahead[:-1]
+        bi, tri = self._models
+        plan = PlanRequest(
+            sample.theta_rad,
+            sample.theta_dot_rad_s,
+            ref.theta_d_rad[ahead],
+            ref.theta_dot_d_rad_s[ahead],
+            (g[0] * ref.r_biceps_nm[now], g[1] * ref.r_triceps_nm[now]),
+            (bi.activation, bi.rate_per_s, tri.activation, tri.rate_per_s),
+            (np.array(bi.in_flight(every, self._delays[0])), np.array(tri.in_flight(every, self._delays[1]))),
+            self._commanded,
+        )
+        return DelayAwareMPC.pack(plan)
+
+    def command(self, sample: Sample) -> tuple[float, float]:
+        self._commanded = (sample.alpha_biceps, sample.alpha_triceps)
+        a_bi = self._models[0].step(sample.alpha_biceps)
+        a_tri = self._models[1].step(sample.alpha_triceps)
+        est = self._estimator
+        if est is not None:
+            est.update(sample.theta_rad, sample.theta_dot_rad_s, sample.tau_exo_nm,
+                       sample.r_biceps_nm * a_bi, sample.r_triceps_nm * a_tri)  # fmt: skip
+            self._gains = (est.gains[0], est.gains[1])
+            self.setup.log.fes_estimate(sample.k, est.delivered_nm, est.gains[0], est.gains[1])
+        result = self.plan(sample)
+        if result is not None:
+            self._tau_exo = result.tau_exo_nm
+            self._alpha = result.alpha if result.alpha is not None else (0.0, 0.0)
+        g = self._gains
+        demand = g[0] * sample.r_biceps_nm * self._alpha[0] + g[1] * sample.r_triceps_nm * self._alpha[1]
+        return self._tau_exo, demand

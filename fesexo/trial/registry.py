@@ -9,10 +9,10 @@ from importlib.metadata import EntryPoint, entry_points
 from fesexo.control.interface import Controller
 from fesexo.errors import ConfigError
 from fesexo.protocol import Condition, Protocol
-from fesexo.trial.controllers import MPC, PD
+from fesexo.trial.controllers import MPC, PD, DelayAwareMPCController
 
 ENTRY_POINT_GROUP = "fesexo.controllers"
-BUILTIN: dict[str, type[Controller]] = {"pd": PD, "mpc": MPC}
+BUILTIN: dict[str, type[Controller]] = {"pd": PD, "mpc": MPC, "mpc-da": DelayAwareMPCController}
 
 
 def _plugins() -> dict[str, EntryPoint]:

@@ -12,7 +12,7 @@ import gc
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from fesexo.control.interface import (
     TrialSetup,
 )
 from fesexo.control.pd import PDController
-from fesexo.dynamics import PlantParams
+from fesexo.dynamics import MuscleDynamics, PlantParams
 from fesexo.errors import ConfigError
 from fesexo.hardware.exo_can import JointState
 from fesexo.loop import ControlLoop, Recording
@@ -47,6 +47,13 @@ class SubjectModel:
     curves: dict[str, RecruitmentCurve]
     maps: dict[str, TorqueMap]
     theta_rest_rad: float
+
+
+def _unset() -> np.ndarray:
+    return np.empty(0)
+
+
+CONTROLLER_NOTES = ("cost_shift", "tau_fes_delivered_est", "fes_gain_biceps", "fes_gain_triceps")
 
 
 @dataclass
@@ -68,10 +75,20 @@ class TrialData:
     flags: np.ndarray
     late: np.ndarray
     solve_time_host: np.ndarray  # the host's computation time of that plan (varies with the host)
+    # what a controller notes (NaN where it does not: an older trial, a controller without them)
+    cost_shift: np.ndarray = field(default_factory=_unset)  # the MPC's input cost shift toward the exo
+    tau_fes_delivered_est: np.ndarray = field(default_factory=_unset)  # FES torque it estimates delivered
+    fes_gain_biceps: np.ndarray = field(default_factory=_unset)  # ... each muscle's gain on R(θ)
+    fes_gain_triceps: np.ndarray = field(default_factory=_unset)
     status: str = "complete"
     detail: str = ""
     wall_s: float = 0.0
     deadline_misses: int = 0
+
+    def __post_init__(self) -> None:
+        for name in CONTROLLER_NOTES:
+            if getattr(self, name).shape != self.t.shape:
+                setattr(self, name, np.full(self.t.shape, np.nan))
 
     @property
     def rms_error_deg(self) -> float:
@@ -144,6 +161,17 @@ class _Log:
     def skipped(self, k: int) -> None:
         self._data.flags[k] |= FLAG_SOLVER_BUSY
 
+    def cost_shift(self, k: int, shift: float) -> None:
+        self._data.cost_shift[k:] = shift  # until the next plan overwrites it
+
+    def fes_estimate(self, k: int, delivered_nm: float, gain_biceps: float, gain_triceps: float) -> None:
+        d = self._data
+        d.tau_fes_delivered_est[k], d.fes_gain_biceps[k], d.fes_gain_triceps[k] = (
+            delivered_nm,
+            gain_biceps,
+            gain_triceps,
+        )
+
 
 def run_trial(
     protocol: Protocol,
@@ -186,18 +214,23 @@ def run_trial(
         np.interp(ref["theta_d"], lookup.grid, lookup.bi),
         np.interp(ref["theta_d"], lookup.grid, lookup.tri),
     )
-    setup = TrialSetup(declared, c, model.plant, reference, s.exo_torque_max_nm, loop.paced, _Log(data), seed)
+    muscles = {m: MuscleDynamics(curve.delay_s, curve.time_to_peak_s) for m, curve in model.curves.items()}
+    setup = TrialSetup(
+        declared, c, model.plant, reference, s.exo_torque_max_nm, loop.paced, _Log(data), seed, muscles
+    )
     controller = controller_class(declared)(setup)
     alloc = FesAllocator(c.allocation.c1, c.allocation.c2, c.allocation.c3, c.allocation.max_iterations)
     fes_every = max(1, round(c.fes_update_period_s / dt))
     # the command of the sample being run: at an FES update the stimulation is decided first (the
     # loop sets pulse widths before the torque), from the same sample the torque then uses
-    now: dict[str, float] = {"k": -1.0, "tau_exo": 0.0, "tau_fes": 0.0, "alpha_bi": 0.0, "alpha_tri": 0.0}
+    now: dict[str, float] = {"k": -1.0, "tau_exo": 0.0, "tau_fes": 0.0, "alpha_bi": 0.0, "alpha_tri": 0.0,
+                             "gain_bi": 1.0, "gain_tri": 1.0}  # fmt: skip
 
     def decide(t: float, st: JointState) -> tuple[int, float, float]:
         k = min(round(t / dt), n - 1)
         r_bi, r_tri = lookup(st.theta_rad)
-        sample = Sample(k, st.theta_rad, st.theta_dot_rad_s, r_bi, r_tri, fes and k % fes_every == 0)
+        sample = Sample(k, st.theta_rad, st.theta_dot_rad_s, r_bi, r_tri, fes and k % fes_every == 0,
+                        st.tau_exo_nm, now["alpha_bi"], now["alpha_tri"])  # fmt: skip
         now["k"] = k
         now["tau_exo"], tau_fes = controller.command(sample)
         now["tau_fes"] = tau_fes if fes else 0.0
@@ -210,7 +243,9 @@ def run_trial(
             k, r_bi, r_tri = decide(t, st)
         else:
             r_bi, r_tri = lookup(st.theta_rad)
-        data.tau_fes_est[k] = r_bi * now["alpha_bi"] + r_tri * now["alpha_tri"]
+        data.tau_fes_est[k] = (
+            now["gain_bi"] * r_bi * now["alpha_bi"] + now["gain_tri"] * r_tri * now["alpha_tri"]
+        )
         if on_sample is not None and k % 100 == 0:
             on_sample(k, data, recording)  # before sample k: the loop has recorded those before it
         return now["tau_exo"]
@@ -221,6 +256,9 @@ def run_trial(
     def pulses(t: float, st: JointState) -> dict[str, float]:
         k, r_bi, r_tri = decide(t, st)
         demand = now["tau_fes"]
+        # the controller's estimate of what each muscle gives now, on the calibrated map
+        now["gain_bi"], now["gain_tri"] = controller.fes_gain()
+        r_bi, r_tri = now["gain_bi"] * r_bi, now["gain_tri"] * r_tri
         alpha = alloc(r_bi, r_tri, demand)
         now["alpha_bi"], now["alpha_tri"] = float(alpha[0]), float(alpha[1])
         if abs(r_bi * alpha[0] + r_tri * alpha[1] - demand) > 0.02 * abs(demand) + 1e-3:

@@ -20,18 +20,25 @@ import contextlib
 import math
 import multiprocessing
 import time
+from collections.abc import Callable
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from fesexo.control.mpc import LinearMPC, MPCResult
-from fesexo.dynamics import PlantParams
+from fesexo.control.mpc import MPCResult
 from fesexo.errors import DeviceError
-from fesexo.protocol import MPCLatency, MPCSettings
+from fesexo.protocol import MPCLatency
 
-# θ, θ̇, θ_d ahead, θ̇_d ahead, FES lower and upper bounds ahead
-Request = tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+class Planner(Protocol):
+    """An MPC as the schedulers drive it: one packed request vector in, one result out."""
+
+    def solve_packed(self, request: np.ndarray) -> MPCResult: ...
+
+
+# builds the planner (in the worker process on the wall clock: a picklable callable, e.g. a partial)
+PlannerFactory = Callable[[], Planner]
 
 
 def delay_samples(solve_time_s: float, period_s: float) -> int:
@@ -63,15 +70,8 @@ class LatencyModel:
 class InlineSolver:
     """Solve now; release the result once its latency has passed in simulated time."""
 
-    def __init__(
-        self,
-        plant: PlantParams,
-        settings: MPCSettings,
-        with_fes: bool,
-        period_s: float,
-        latency: LatencyModel | None = None,
-    ) -> None:
-        self._mpc = LinearMPC(plant, settings, with_fes=with_fes)
+    def __init__(self, planner: Planner, period_s: float, latency: LatencyModel | None = None) -> None:
+        self._mpc = planner
         self._period_s = period_s
         self._latency = latency
         self._pending: MPCResult | None = None
@@ -80,8 +80,8 @@ class InlineSolver:
     def busy(self) -> bool:
         return self._pending is not None
 
-    def submit(self, k: int, request: Request) -> None:
-        result = self._mpc.solve(*request)
+    def submit(self, k: int, request: np.ndarray) -> None:
+        result = self._mpc.solve_packed(request)
         latency_s = (
             result.solve_time_s if self._latency is None else self._latency.latency_s(result.solve_time_s)
         )
@@ -99,35 +99,19 @@ class InlineSolver:
         pass
 
 
-def _pack(request: Request) -> bytes:
-    """A request as one float64 buffer (pickling a tuple of arrays costs the loop ~10× more)."""
-    theta, theta_dot, *ahead = request
-    return np.concatenate([[theta, theta_dot], *ahead]).tobytes()
-
-
-def _unpack(buffer: bytes, horizon: int) -> Request:
-    v = np.frombuffer(buffer, dtype=float)
-    n1 = horizon + 1
-    return (
-        float(v[0]),
-        float(v[1]),
-        v[2 : 2 + n1],
-        v[2 + n1 : 2 + 2 * n1],
-        v[2 + 2 * n1 : 2 + 2 * n1 + horizon],
-        v[2 + 2 * n1 + horizon :],
-    )
-
-
-def _serve(conn: Connection, plant: PlantParams, settings: MPCSettings, with_fes: bool) -> None:
-    """Worker process: build the MPC once, then answer each request with its result."""
-    mpc = LinearMPC(plant, settings, with_fes=with_fes)
+def _serve(conn: Connection, factory: PlannerFactory) -> None:
+    """Worker process: build the MPC once, then answer each request (one float64 buffer: pickling a
+    tuple of arrays costs the loop ~10× more) with its result."""
+    mpc = factory()
     conn.send_bytes(b"ready")
     while True:
         buffer = conn.recv_bytes()
         if not buffer:  # the loop is done
             return
-        r = mpc.solve(*_unpack(buffer, settings.horizon))
-        conn.send_bytes(np.array([r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success]).tobytes())
+        r = mpc.solve_packed(np.frombuffer(buffer, dtype=float))
+        alpha = r.alpha if r.alpha is not None else (math.nan, math.nan)
+        reply = [r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success, r.cost_shift, *alpha]
+        conn.send_bytes(np.array(reply, dtype=float).tobytes())
 
 
 def _worker_gone(what: str) -> DeviceError:
@@ -140,10 +124,10 @@ class ProcessSolver:
 
     STARTUP_TIMEOUT_S = 60.0
 
-    def __init__(self, plant: PlantParams, settings: MPCSettings, with_fes: bool) -> None:
+    def __init__(self, factory: PlannerFactory) -> None:
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, plant, settings, with_fes), daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(child, factory), daemon=True)
         self._proc.start()
         child.close()
         self._busy = False
@@ -168,9 +152,9 @@ class ProcessSolver:
     def busy(self) -> bool:
         return self._busy
 
-    def submit(self, k: int, request: Request) -> None:
+    def submit(self, k: int, request: np.ndarray) -> None:
         try:
-            self._conn.send_bytes(_pack(request))
+            self._conn.send_bytes(np.ascontiguousarray(request, dtype=float).tobytes())
         except OSError as exc:  # BrokenPipeError: the worker is gone
             raise _worker_gone("died") from exc
         self._busy = True
@@ -183,11 +167,16 @@ class ProcessSolver:
             if not self._proc.is_alive():
                 raise _worker_gone("died")
             return None
-        tau_exo, tau_fes, solve_s, success = np.frombuffer(self._receive("died"), dtype=float)
+        tau_exo, tau_fes, solve_s, success, shift, a_bi, a_tri = np.frombuffer(
+            self._receive("died"), dtype=float
+        )
         self._busy = False
         # the latency that matters on a wall-clock rig: from request to result in the loop
         latency_s = time.perf_counter() - self._sent_at
-        return MPCResult(float(tau_exo), float(tau_fes), float(solve_s), bool(success), latency_s)
+        alpha = None if math.isnan(a_bi) else (float(a_bi), float(a_tri))
+        return MPCResult(
+            float(tau_exo), float(tau_fes), float(solve_s), bool(success), latency_s, float(shift), alpha
+        )
 
     def close(self) -> None:
         with contextlib.suppress(BrokenPipeError, OSError):  # the worker is gone already: nothing to stop

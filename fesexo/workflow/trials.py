@@ -22,7 +22,7 @@ from fesexo.trial.registry import check_controllers
 from fesexo.trial.runner import ARRAYS, TrialData, run_trial
 from fesexo.trial.schedule import make_schedule, schedule_seed, trial_seed
 from fesexo.trial.trajectory import load_trajectory
-from fesexo.workflow.operator import Operator
+from fesexo.workflow.operator import Operator, Unattended
 from fesexo.workflow.rig import connected_rig
 from fesexo.workflow.zeroing import check_session_zero
 
@@ -67,15 +67,38 @@ def write_trial(
     session.write_trial(attempt, info, {name: getattr(data, name) for name in ARRAYS}, events, truth)
 
 
-def _forearm_truth(sim: SimulatedRig | None, data: TrialData) -> dict[str, np.ndarray] | None:
-    """The forearm's true angle at each of the trial's samples: the recording's last step is the trial's
-    last sample (a wall-clock trial's warm-up hold comes before its first)."""
+def _trial_truth(sim: SimulatedRig | None, data: TrialData) -> dict[str, np.ndarray] | None:
+    """The simulator's truth (TRUTH_DATASETS) at each of the trial's samples: the recording's last
+    step is the trial's last sample (a wall-clock trial's warm-up hold comes before its first)."""
     if sim is None:
         return None
-    times, angles = sim.body.stop_recording()
+    recorded = sim.body.stop_recording()
+    times = recorded.pop("t")
     if times.size == 0 or data.t.size == 0:
         return None
-    return {"theta_forearm": np.interp(times[-1] - (data.t[-1] - data.t), times, angles)}
+    at = times[-1] - (data.t[-1] - data.t)
+    return {name: np.interp(at, times, values) for name, values in recorded.items()}
+
+
+def lone_trial(session: Session, protocol: Protocol, condition: str, realtime: bool = False) -> TrialData:
+    """One trial of a calibrated subject outside its schedule, written nowhere (benchmarks, sweeps):
+    connected as ``run_schedule`` connects (the subject's stimulation ceilings, the zero checked), the
+    arm moved to rest and held, then the trial; ``protocol`` may differ from the session's in its
+    controllers' settings."""
+    model = load_subject_model(session, protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    ceilings = stimulation_ceilings(model.curves)
+    with connected_rig(protocol, session.subject_id, realtime, ceilings) as (sim, devices, sup):
+        check_session_zero(session, protocol, devices, sup, sim, Unattended())
+        sup.arm(protocol.stimulation.frequency_hz)
+        rig = ArmedRig(protocol, sup, paced=realtime)
+        rig.move(model.theta_rest_rad, 2.0)
+        rig.hold(0.5)
+        if sim is not None:
+            sim.body.start_trial()
+        data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
+        sup.release()
+    return data
 
 
 def check_condition(protocol: Protocol, condition: str | None) -> None:
@@ -182,14 +205,14 @@ def run_schedule(
                 except BaseException as exc:
                     partial = getattr(exc, "trial", None)
                     if partial is not None:
-                        truth = _forearm_truth(sim, partial)
+                        truth = _trial_truth(sim, partial)
                         write_trial(session, attempts, slot, partial, pending_events(), truth, traced)
                         operator.say(
                             f"{header} aborted after {len(partial.t) / 1000:.1f} s; kept as aborted", "error"
                         )
                     raise
                 with rig.held():  # the durable write takes its time; the arm stays held meanwhile
-                    truth = _forearm_truth(sim, data)
+                    truth = _trial_truth(sim, data)
                     write_trial(session, attempts, slot, data, pending_events(), truth, traced)
                 status[slot] = "complete"
                 result.trials.append(data)

@@ -1,24 +1,40 @@
-"""When MPC solutions take effect: the worker process answers what the inline solver answers,
-never blocks the loop, and a dead worker is a clear device error."""
+"""When MPC solutions take effect: the worker process answers what the inline solver answers (the
+paper's MPC and the delay-aware one), never blocks the loop, and a dead worker is a clear device error."""
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 import pytest
 
+from fesexo.control.delay_mpc import DelayAwareMPC, PlanRequest
 from fesexo.control.mpc import LinearMPC
-from fesexo.dynamics import PlantParams
+from fesexo.dynamics import MuscleDynamics, PlantParams
 from fesexo.errors import DeviceError
 from fesexo.protocol import Protocol
-from fesexo.trial.solver import InlineSolver, LatencyModel, ProcessSolver, Request, delay_samples
+from fesexo.trial.solver import InlineSolver, LatencyModel, ProcessSolver, delay_samples
 
 PLANT = PlantParams(0.1, 2.5, -0.7, 0.18, 0.039)
 
 
-def _request(n: int, target: float) -> Request:
-    return (-0.7, 0.1, np.full(n + 1, target), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9))
+MUSCLES = (MuscleDynamics(0.045, 0.09), MuscleDynamics(0.065, 0.12))
+
+
+def _request(n: int, target: float) -> np.ndarray:
+    return LinearMPC.pack(
+        -0.7, 0.1, np.full(n + 1, target), np.zeros(n + 1), np.full(n, -0.4), np.full(n, 0.9)
+    )
+
+
+def _delay_aware_request(mpc: DelayAwareMPC, target: float) -> np.ndarray:
+    n = mpc.settings.horizon
+    flight = (np.full(mpc.delays[0], 0.2), np.zeros(mpc.delays[1]))
+    torque = (np.full(n, 2.0), np.full(n, -1.5))
+    state = (0.1, 0.0, 0.0, 0.0)
+    plan = PlanRequest(-0.7, 0.1, np.full(n + 1, target), np.zeros(n + 1), torque, state, flight, (0.2, 0.0))
+    return DelayAwareMPC.pack(plan)
 
 
 def _ready(solver: ProcessSolver) -> None:
@@ -37,19 +53,33 @@ def _result(solver: ProcessSolver, k: int) -> object:
 
 
 @pytest.mark.realtime
-def test_the_worker_process_answers_what_the_mpc_answers_in_process(protocol: Protocol) -> None:
-    n = protocol.control.mpc.horizon
-    reference = LinearMPC(PLANT, protocol.control.mpc, with_fes=True)
-    solver = ProcessSolver(PLANT, protocol.control.mpc, with_fes=True)
+@pytest.mark.parametrize("planner", ["paper", "delay-aware"])
+def test_the_worker_process_answers_what_the_mpc_answers_in_process(protocol: Protocol, planner: str) -> None:
+    n, s = protocol.control.mpc.horizon, protocol.control.mpc
+    if planner == "paper":
+        factory = functools.partial(LinearMPC, PLANT, s, with_fes=True)
+
+        def request(target: float) -> np.ndarray:
+            return _request(n, target)
+    else:
+        factory = functools.partial(DelayAwareMPC, PLANT, s, MUSCLES, 2)
+
+        def request(target: float) -> np.ndarray:
+            return _delay_aware_request(reference, target)  # type: ignore[arg-type]
+
+    reference = factory()
+    solver = ProcessSolver(factory)
     try:
         _ready(solver)
         for k, target in enumerate([-0.5, -0.45, -0.4]):  # successive solves share the warm start
-            expected = reference.solve(*_request(n, target))
-            solver.submit(k, _request(n, target))
+            expected = reference.solve_packed(request(target))
+            solver.submit(k, request(target))
             assert solver.busy()  # handing over the request does not wait for the solve
             result = _result(solver, k)
             assert result.tau_exo_nm == pytest.approx(expected.tau_exo_nm, abs=1e-9)  # type: ignore[attr-defined]
             assert result.tau_fes_nm == pytest.approx(expected.tau_fes_nm, abs=1e-9)  # type: ignore[attr-defined]
+            assert result.alpha == expected.alpha  # type: ignore[attr-defined]
+            assert result.cost_shift == expected.cost_shift  # type: ignore[attr-defined]
             assert result.success and not solver.busy()  # type: ignore[attr-defined]
     finally:
         solver.close()
@@ -57,7 +87,7 @@ def test_the_worker_process_answers_what_the_mpc_answers_in_process(protocol: Pr
 
 @pytest.mark.realtime
 def test_a_dead_worker_is_a_device_error_not_a_hang(protocol: Protocol) -> None:
-    solver = ProcessSolver(PLANT, protocol.control.mpc, with_fes=False)
+    solver = ProcessSolver(functools.partial(LinearMPC, PLANT, protocol.control.mpc, with_fes=False))
     try:
         _ready(solver)
         solver._proc.kill()  # the worker crashes (out of memory, a bug in a solver library)
@@ -70,7 +100,7 @@ def test_a_dead_worker_is_a_device_error_not_a_hang(protocol: Protocol) -> None:
 
 
 def test_in_lockstep_a_solution_takes_effect_after_its_solve_time(protocol: Protocol) -> None:
-    solver = InlineSolver(PLANT, protocol.control.mpc, with_fes=True, period_s=1e-3)  # no model: measured
+    solver = InlineSolver(LinearMPC(PLANT, protocol.control.mpc, with_fes=True), period_s=1e-3)  # measured
     solver.submit(100, _request(protocol.control.mpc.horizon, -0.5))
     ready_k = 100 + delay_samples(solver._pending.solve_time_s, 1e-3)  # type: ignore[union-attr]
     assert all(solver.poll(k) is None for k in range(100, ready_k))
@@ -101,7 +131,7 @@ def test_lockstep_latency_comes_from_the_protocols_model_not_the_host(protocol: 
 
 def test_a_modelled_latency_sets_when_the_result_acts(protocol: Protocol) -> None:
     settings = protocol.derive({"control.mpc_latency.fixed_ms": 4.2}).control.mpc_latency
-    solver = InlineSolver(PLANT, protocol.control.mpc, True, 1e-3, LatencyModel(settings))
+    solver = InlineSolver(LinearMPC(PLANT, protocol.control.mpc, True), 1e-3, LatencyModel(settings))
     solver.submit(100, _request(protocol.control.mpc.horizon, -0.5))
     assert all(solver.poll(k) is None for k in range(100, 105))
     result = solver.poll(105)

@@ -19,11 +19,12 @@ from collections.abc import Collection
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import expm
 
 from fesexo.dynamics import (
     FRICTION_TANH_GAIN,
+    Activation,
     JointStops,
+    MuscleDynamics,
     PlantParams,
     acceleration,
     gravity_torque,
@@ -34,6 +35,9 @@ from fesexo.hardware.sim.subject import FesVariabilityTruth, MuscleTruth, Virtua
 from fesexo.protocol.schema import BODY_EFFECTS
 
 _NOISE_BLOCK = 4096
+# what a recording keeps after every step: time, the forearm's angle, each muscle's torque at the
+# elbow and its torque scale (MuscleState.torque_scale)
+RECORDED = ("t", "theta_forearm", "tau_biceps", "tau_triceps", "torque_scale_biceps", "torque_scale_triceps")
 
 
 class SensorReading(NamedTuple):
@@ -78,19 +82,8 @@ class MuscleState:
         self._noisy = noisy
         self._fatigue = fatigue
         self._fatigue_constants = (truth.fatigue_min, truth.fatigue_time_s, truth.recovery_time_s)
-        self._delay: deque[float] = deque([0.0] * max(1, round(truth.delay_s / dt_s)))
-        w = 1.0 / truth.time_to_peak_s
-        # exact zero-order-hold discretization of H(s) = ω² / (s + ω)², state [a, ȧ]
-        m = np.zeros((3, 3))
-        m[:2, :2] = [[0.0, 1.0], [-w * w, -2.0 * w]]
-        m[1, 2] = w * w
-        # Python floats: numpy scalars here would turn the whole body state into numpy scalars,
-        # whose arithmetic is several times slower (the same IEEE results)
-        e = expm(m * dt_s).tolist()
-        self._a11, self._a12, self._a21, self._a22 = e[0][0], e[0][1], e[1][0], e[1][1]
-        self._b1, self._b2 = e[0][2], e[1][2]
+        self._activation = Activation(MuscleDynamics(truth.delay_s, truth.time_to_peak_s), dt_s)
         self.activation = 0.0
-        self._activation_rate = 0.0
         self.fitness = 1.0  # μ of the fatigue model, 1 = fresh
         self.gain = 1.0  # trial-to-trial recruitment drift
         self._noise = 0.0
@@ -112,11 +105,7 @@ class MuscleState:
     def step(self, pw_s: float, current_a: float, spread: float = 0.0) -> None:
         """One period; ``spread``: recruitment the antagonist's channel adds by current spread."""
         recruited = self.recruitment(pw_s, current_a)
-        self._delay.append(min(1.0, recruited + spread) if spread else recruited)
-        u = self._delay.popleft()
-        a, r = self.activation, self._activation_rate
-        self.activation = self._a11 * a + self._a12 * r + self._b1 * u
-        self._activation_rate = self._a21 * a + self._a22 * r + self._b2 * u
+        self.activation = self._activation.step(min(1.0, recruited + spread) if spread else recruited)
         if self._fatigue:
             fitness_min, fatigue_time_s, recovery_time_s = self._fatigue_constants
             act = min(max(self.activation, 0.0), 1.0)
@@ -132,6 +121,13 @@ class MuscleState:
             time_s = v.potentiation_rise_s if target > self.potentiation else v.potentiation_decay_s
             self.potentiation += self.dt_s * (target - self.potentiation) / time_s
 
+    @property
+    def torque_scale(self) -> float:
+        """How strong the muscle is now against its fresh self: fatigue × the trial's recruitment drift
+        × potentiation (the truth an online FES gain estimate is measured against; the torque noise
+        and the force-velocity factor are excluded, they change within milliseconds)."""
+        return self.fitness * self.gain * (1.0 + self.potentiation)
+
     def torque_nm(self, theta_rad: float, theta_dot_rad_s: float = 0.0) -> float:
         """Signed torque the muscle exerts now at this angle (and velocity, with fes_variability)."""
         scale = self.fitness * self.gain * (1.0 + self._noise)
@@ -142,8 +138,8 @@ class MuscleState:
 
     def rest(self, duration_s: float) -> None:
         """No stimulation for a while: activation decays away and fatigue recovers (exactly)."""
-        self._delay = deque([0.0] * len(self._delay))
-        self.activation = self._activation_rate = 0.0
+        self._activation = Activation(self._activation.dynamics, self.dt_s)
+        self.activation = 0.0
         self.fitness = 1.0 - (1.0 - self.fitness) * math.exp(-duration_s / self.truth.recovery_time_s)
         if self._variability is not None:
             self.potentiation *= math.exp(-duration_s / self._variability.potentiation_decay_s)
@@ -220,7 +216,7 @@ class Body:
         self._velocity_window: deque[float] = deque(
             [self._encoder_reading_rad()] * ((self._drive.velocity_window_steps + 1) if self._drive else 1)
         )
-        self._recording: tuple[list[float], list[float]] | None = None  # (time, forearm angle) after steps
+        self._recording: list[tuple[float, ...]] | None = None  # RECORDED rows
 
     @property
     def encoder_theta_rad(self) -> float:
@@ -273,7 +269,8 @@ class Body:
             bi.step(pw_biceps_s, current_biceps_a, from_tri)
             tri.step(pw_triceps_s, current_triceps_a, from_bi)
         theta, theta_dot = self.theta_rad, self.theta_dot_rad_s
-        tau_arm = bi.torque_nm(theta, theta_dot) + tri.torque_nm(theta, theta_dot)
+        tau_bi, tau_tri = bi.torque_nm(theta, theta_dot), tri.torque_nm(theta, theta_dot)
+        tau_arm = tau_bi + tau_tri
         if self._passive is not None:
             tau_arm += self._passive.torque_nm(theta, theta_dot)
         if self._transmission is not None:
@@ -287,8 +284,9 @@ class Body:
             self._velocity_window.append(self._encoder_reading_rad())
             self._velocity_window.popleft()
         if self._recording is not None:
-            self._recording[0].append(self.time_s)
-            self._recording[1].append(self.theta_rad)
+            self._recording.append(
+                (self.time_s, self.theta_rad, tau_bi, tau_tri, bi.torque_scale, tri.torque_scale)
+            )
         return self.theta_rad, self.theta_dot_rad_s
 
     def _through_gear(self, tau_motor_nm: float) -> float:
@@ -336,15 +334,15 @@ class Body:
         self.link_theta_rad, self.link_theta_dot_rad_s = new_theta, new_theta_dot
 
     def start_recording(self) -> float:
-        """Keep the forearm's true angle after every step from now on; the time recording starts."""
-        self._recording = ([], [])
+        """Keep the simulator's truth after every step from now on (RECORDED); the time it starts."""
+        self._recording = []
         return self.time_s
 
-    def stop_recording(self) -> tuple[np.ndarray, np.ndarray]:
-        """(time, forearm angle) after each step since ``start_recording`` (the simulator's truth)."""
-        times, angles = self._recording or ([], [])
+    def stop_recording(self) -> dict[str, np.ndarray]:
+        """The truth after each step since ``start_recording``: RECORDED names → arrays."""
+        rows = np.array(self._recording or [], dtype=float).reshape(-1, len(RECORDED))
         self._recording = None
-        return np.array(times), np.array(angles)
+        return {name: rows[:, i] for i, name in enumerate(RECORDED)}
 
     def _coupled_step(self, tau_motor_nm: float, tau_arm_nm: float) -> None:
         """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held); a link
