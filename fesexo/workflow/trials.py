@@ -104,6 +104,12 @@ def lone_trial(session: Session, protocol: Protocol, condition: str, realtime: b
 def check_condition(protocol: Protocol, condition: str | None) -> None:
     """Refuse a condition the protocol's schedule does not run, naming the closest one."""
     scheduled = protocol.schedule.conditions
+    if condition is not None and condition in protocol.conditions and condition not in scheduled:
+        raise ConfigError(
+            f"--condition {condition!r} is declared in {protocol.path.name} but its schedule does not run it",
+            hint=f'list it in the protocol\'s [schedule] conditions = ["{condition}", ...] (a new study: '
+            "a session keeps the protocol it was recorded with)",
+        )
     if condition is not None and condition not in scheduled:
         close = difflib.get_close_matches(condition, scheduled, n=1, cutoff=0.4)
         raise ConfigError(
