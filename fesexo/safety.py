@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import signal
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -341,7 +342,11 @@ class Supervisor:
 
     @contextmanager
     def signals(self) -> Iterator[None]:
-        """While inside, SIGINT/SIGTERM make the next command trip to the safe state."""
+        """While inside, SIGINT/SIGTERM make the next command trip to the safe state. Only the main
+        thread receives signals: in another (a Dask worker's task) the process's owner handles them."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
 
         def handler(signum: int, _frame: FrameType | None) -> None:
             self.pending_signal = signum

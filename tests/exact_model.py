@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from fesexo.calibration.procedures import ArmedRig
 from fesexo.calibration.recruitment import RecruitmentCurve
 from fesexo.calibration.torque_map import TorqueMap
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.hardware.sim.subject import MuscleTruth, VirtualSubject
 from fesexo.protocol import Protocol
-from fesexo.trial.runner import SubjectModel
+from fesexo.trial.runner import SubjectModel, TrialData, run_trial
+from fesexo.trial.trajectory import load_trajectory
+from fesexo.workflow.rig import connected_rig
 
 MAP_ANGLES_RAD = np.radians(np.linspace(-65.0, 20.0, 8))
 
@@ -54,3 +57,24 @@ def exact_model(subject: VirtualSubject, protocol: Protocol, map_scale: float = 
         torque = [map_scale * truth.sign * full * truth.max_torque_nm(float(t)) for t in MAP_ANGLES_RAD]
         maps[name] = TorqueMap(sign=truth.sign).fit(MAP_ANGLES_RAD, np.array(torque))
     return SubjectModel(subject.plant().inside_stops, curves, maps, subject.theta_rest_rad)
+
+
+def exact_trial(
+    protocol: Protocol, condition: str, subject: str = "S71", map_scale: float = 1.0
+) -> TrialData:
+    """One trial of ``condition`` on a virtual subject with the model a perfect calibration would give
+    (``map_scale`` times the true torque map), the joint zeroed exactly; no session file."""
+    with connected_rig(protocol, subject) as (sim, devices, sup):
+        assert sim is not None
+        model = exact_model(sim.subject, protocol, map_scale=map_scale)
+        devices.exo.zero = sim.exact_zero
+        trajectory = load_trajectory(
+            protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad
+        )
+        sup.arm(protocol.stimulation.frequency_hz)
+        rig = ArmedRig(protocol, sup, paced=False)
+        rig.move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
+        sim.body.start_trial()
+        data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
+        sup.release()
+    return data

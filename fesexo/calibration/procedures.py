@@ -32,6 +32,7 @@ def _no_progress(_fraction: float) -> None:
 HELD_AT_SETPOINT_RAD = 0.01  # an arm this close to the hold's set-point is held there (see held)
 KEEP_SEGMENT_S = 0.02  # the holding thread's segments (see ArmedRig.held): how long a measurement may wait
 REST_SETTLE_S = 0.1  # held with stimulation off before a lockstep rest jumps ahead
+MAP_ACTIVATION_MIN = 0.05  # a map hold's predicted activation below this cannot be scaled to full
 
 
 class ArmedRig:
@@ -290,6 +291,15 @@ def search_pulse_widths(
             hint="move the electrodes onto the motor point, or raise rig.stimulator.current_ma."
             f"{muscle} within the subject's comfort, then run the wizard again (it resumes here)",
         )
+    if pw_min >= accepted:
+        # the recruitment curve needs a range to ramp over: at one pulse width nothing can be fitted
+        raise CalibrationError(
+            f"{muscle}: the first measurable torque (≥ {s.measurable_torque_nm:.2f} N·m) came only at the "
+            f"comfort limit {accepted * 1e6:.0f} µs, which leaves no pulse-width range to calibrate",
+            hint="move the electrodes onto the motor point or raise rig.stimulator.current_ma."
+            f"{muscle} within the subject's comfort (a lower pw_search_step_us finds the onset closer), "
+            "then run the wizard again (it resumes here)",
+        )
     return pw_min, accepted
 
 
@@ -427,8 +437,14 @@ def measure_torque_map(
                 magnitude = response_nm(rec, signs[muscle], baseline_window_s, start, rec.t[-1] + 1e-9)
                 if expected_activation is not None:
                     pw = rec.pw_biceps if muscle == "biceps" else rec.pw_triceps
-                    activation = expected_activation(muscle, pw, rig.period_s)
-                    magnitude /= float(np.mean(activation[rec.t >= start]))
+                    activation = float(np.mean(expected_activation(muscle, pw, rig.period_s)[rec.t >= start]))
+                    if not activation > MAP_ACTIVATION_MIN:
+                        raise CalibrationError(
+                            f"{muscle}: its recruitment curve predicts no activation ({activation:.2f}) at "
+                            f"pw_max {pw_max * 1e6:.0f} µs, so the map's torque cannot be scaled to full",
+                            hint="redo the recruitment curves: fesexo calibrate --step recruitment --redo",
+                        )
+                    magnitude /= activation
                 theta[muscle].append(float(np.mean(rec.theta[rec.t >= start])))
                 torque[muscle].append(signs[muscle] * magnitude)
                 rig.rest(s.rest_s)

@@ -37,6 +37,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "Run a whole virtual study on the simulated rig (calibration and 20 trials per subject), "
         "then report.",
     ),
+    "sweep": (
+        "fesexo.cli.sweep",
+        "sweep",
+        "Sweep protocol changes over a virtual cohort (local or on a Dask cluster): summary, Pareto figure.",
+    ),
     "rig": ("fesexo.cli.rig", "app", "Check the rig the protocol names, or serve the simulated rig."),
     "session": ("fesexo.cli.session", "app", "Inspect session files."),
     "protocol": (

@@ -9,6 +9,7 @@ a consistent view. Readers need only h5py; every dataset carries its unit.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -60,6 +61,8 @@ def session_path(sessions_dir: Path, subject_id: str) -> Path:
 
 
 COMPRESS_FROM = 1024  # numeric datasets this long or longer are stored chunked and compressed
+CHUNK_SAMPLES = 65_536  # a trial's series is one chunk (a 13 s trial: 13 001 samples): fewest headers
+GZIP_LEVEL = 6  # of 9 (9 saves about 1 % more on a trial, at a slower write)
 
 
 def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> h5py.Dataset:
@@ -74,12 +77,34 @@ def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> h5py.Dataset
         array = np.asarray(data)
         if array.ndim == 1 and array.size >= COMPRESS_FROM and array.dtype.kind in "biuf":
             ds = group.create_dataset(
-                name, data=array, chunks=True, shuffle=True, compression="gzip", compression_opts=4
+                name,
+                data=array,
+                chunks=(min(array.size, CHUNK_SAMPLES),),
+                shuffle=True,
+                compression="gzip",
+                compression_opts=GZIP_LEVEL,
             )
         else:
             ds = group.create_dataset(name, data=array)
     ds.attrs["unit"] = unit
     return ds
+
+
+def _content_sha256(data: Any) -> str:
+    array = np.ascontiguousarray(data)
+    return hashlib.sha256(array.dtype.str.encode() + array.tobytes()).hexdigest()
+
+
+def _link_same(trials: h5py.Group, g: h5py.Group, name: str, data: Any) -> bool:
+    """Where an earlier trial holds exactly these values under ``name`` (the trial's time base and
+    reference are the session's), the new trial's dataset is a hard link to it: stored once, read
+    as its own by plain h5py."""
+    digest = _content_sha256(data)
+    for other in trials.values():
+        if other.name != g.name and name in other and other[name].attrs.get("content_sha256") == digest:
+            g[name] = other[name]
+            return True
+    return False
 
 
 def _replace_group(f: h5py.File, path: str) -> h5py.Group:
@@ -253,6 +278,9 @@ TRUTH_DATASETS: dict[str, str] = {  # a simulated trial's truth at its samples (
     "torque_scale_biceps": "",  # its strength against its fresh self: fatigue × drift × potentiation
     "torque_scale_triceps": "",
 }
+# the same in every trial of a session (its time base, the phases and the reference, from the trajectory
+# and the subject's resting angle): stored once, each later trial's dataset a hard link (_link_same)
+SHARED_TRIAL_DATASETS = frozenset({"t", "phase", "theta_d"})
 SAMPLE_COLUMNS = {  # trials_frame(per="sample"): column -> (dataset, unit)
     "t_s": ("t", "s"),
     "phase": ("phase", ""),
@@ -660,9 +688,14 @@ class Session:
             raise ValueError(f"trial arrays lack {sorted(missing)}")
 
         def write(f: h5py.File) -> None:
-            g = f.require_group("trials").create_group(f"{attempt:02d}")
+            trials = f.require_group("trials")
+            g = trials.create_group(f"{attempt:02d}")
             for name, unit in TRIAL_DATASETS.items():
-                _dataset(g, name, arrays[name], unit)
+                if name in SHARED_TRIAL_DATASETS and _link_same(trials, g, name, arrays[name]):
+                    continue
+                ds = _dataset(g, name, arrays[name], unit)
+                if name in SHARED_TRIAL_DATASETS:
+                    ds.attrs["content_sha256"] = _content_sha256(arrays[name])
             if truth:
                 hidden = g.create_group("truth")
                 for name, values in truth.items():

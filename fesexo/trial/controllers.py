@@ -15,8 +15,12 @@ from fesexo.control.interface import Controller, Sample, TrialSetup
 from fesexo.control.mpc import LinearMPC, MPCResult
 from fesexo.control.pd import FesProportional, PDController
 from fesexo.dynamics import Activation
+from fesexo.errors import SafetyStop
 from fesexo.protocol import MPCSettings
 from fesexo.trial.solver import InlineSolver, LatencyModel, PlannerFactory, ProcessSolver, wait_ready
+
+# consecutive failed plans for longer than this stop the trial; meanwhile the last good plan holds
+SOLVER_FAILING_MAX_S = 0.1
 
 
 class PD(Controller):
@@ -59,6 +63,7 @@ class _Planned(Controller):
         self._ahead = np.arange(settings.horizon + 1) * self._every
         self._request: np.ndarray | None = None  # this sample's request, submitted after its command
         self._asked_k = 0
+        self._failing_since: int | None = None  # the sample of the first of consecutive failed plans
 
     def wait_ready(self, hold: Callable[[], None]) -> None:
         if isinstance(self._solver, ProcessSolver):
@@ -70,7 +75,12 @@ class _Planned(Controller):
         result = self._solver.poll(k)
         if result is not None:
             log.solve(self._asked_k, result.latency_s, result.solve_time_s, result.success)
-            log.cost_shift(k, result.cost_shift)
+            if result.success:
+                self._failing_since = None
+                log.cost_shift(k, result.cost_shift)
+            else:
+                self._failed(k)
+                result = None
         if k % self._every == 0:
             if self._solver.busy():
                 log.skipped(k)  # the previous solve is still running: skip this tick
@@ -78,6 +88,19 @@ class _Planned(Controller):
                 self._request = self.request(sample, np.minimum(k + self._ahead, self._n - 1))
                 self._asked_k = k
         return result
+
+    def _failed(self, k: int) -> None:
+        """A plan that failed (not finite, or its constraints violated) is not applied: the last good
+        plan's command holds; a solver that keeps failing stops the trial (the rig made safe)."""
+        if self._failing_since is None:
+            self._failing_since = k
+        failing_s = (k - self._failing_since) * self.setup.control.loop_period_s
+        if failing_s > SOLVER_FAILING_MAX_S:
+            raise SafetyStop(
+                f"the MPC's solver found no valid plan for {failing_s * 1e3:.0f} ms "
+                f"(limit {SOLVER_FAILING_MAX_S * 1e3:.0f} ms)",
+                hint="check the condition's weights and the protocol's solver, then rerun the trial",
+            )
 
     def request(self, sample: Sample, ahead: np.ndarray) -> np.ndarray:
         """The packed request of this MPC tick; ``ahead``: the sample indices of the horizon."""

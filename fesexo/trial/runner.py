@@ -162,7 +162,7 @@ class _Log:
         self._data.flags[k] |= FLAG_SOLVER_BUSY
 
     def cost_shift(self, k: int, shift: float) -> None:
-        self._data.cost_shift[k:] = shift  # until the next plan overwrites it
+        self._data.cost_shift[k] = shift  # it holds until the next plan: filled forward by _fill
 
     def fes_estimate(self, k: int, delivered_nm: float, gain_biceps: float, gain_triceps: float) -> None:
         d = self._data
@@ -315,4 +315,16 @@ def _fill(data: TrialData, rec: Recording) -> TrialData:
     data.pw_biceps[:] = rec.pw_biceps[:n]
     data.pw_triceps[:] = rec.pw_triceps[:n]
     data.late[:] = rec.late_s[:n]
+    data.cost_shift[:] = _held(data.cost_shift)
     return data
+
+
+def _held(values: np.ndarray) -> np.ndarray:
+    """Each value carried forward over the NaNs after it (those before the first stay NaN)."""
+    known = ~np.isnan(values)
+    if not known.any():
+        return values
+    last = np.maximum.accumulate(np.where(known, np.arange(values.size), 0))
+    out = values[last]
+    out[: int(np.argmax(known))] = np.nan
+    return out

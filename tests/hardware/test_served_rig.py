@@ -25,35 +25,10 @@ from fesexo.hardware.sim.subject import virtual_subject
 from fesexo.protocol import Protocol
 from fesexo.session.store import Session
 from tests.conftest import fesexo_cli
+from tests.quick import QUICK
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-# A short calibration (fewer angles, shorter holds and rests) so that all of it runs on the wall clock
-# in CI: the served rig answers in real time, so the hardware path cannot fast-forward a rest.
-QUICK = {
-    "calibration.gravity.angles_deg": [-60.0, -40.0, -20.0, 0.0, 15.0],
-    "calibration.gravity.move_s": 1.5,
-    "calibration.gravity.settle_s": 0.5,
-    "calibration.gravity.hold_s": 1.0,
-    "calibration.recruitment.pw_search_start_us": 20,
-    "calibration.recruitment.pw_search_step_us": 10,
-    "calibration.recruitment.pw_search_train_s": 0.3,
-    "calibration.recruitment.pw_search_rest_s": 0.3,
-    "calibration.recruitment.conditioning_s": 0.5,
-    "calibration.recruitment.conditioning_rest_s": 1.0,
-    "calibration.recruitment.impulse_count": 2,
-    "calibration.recruitment.impulse_interval_s": 1.0,
-    "calibration.recruitment.ramp_count": 2,
-    "calibration.recruitment.ramp_up_s": 1.0,
-    "calibration.recruitment.ramp_down_s": 1.0,
-    "calibration.recruitment.ramp_rest_s": 1.0,
-    "calibration.torque_map.rest_before_s": 1.0,
-    "calibration.torque_map.angle_count": 4,
-    "calibration.torque_map.passes": 1,
-    "calibration.torque_map.move_s": 1.5,
-    "calibration.torque_map.settle_s": 0.5,
-    "calibration.torque_map.rest_s": 1.0,
-}
 SUBJECT = "S41"
 
 

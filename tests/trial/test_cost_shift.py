@@ -10,37 +10,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fesexo.calibration.procedures import ArmedRig
 from fesexo.control.mpc import CostShift
 from fesexo.protocol import Protocol
-from fesexo.trial.runner import TrialData, run_trial
-from fesexo.trial.trajectory import PHASE_TASK, load_trajectory
-from fesexo.workflow.rig import connected_rig
-from tests.exact_model import exact_model
-
-
-def _trial(protocol: Protocol, condition: str, map_scale: float) -> TrialData:
-    with connected_rig(protocol, "S71") as (sim, devices, sup):
-        assert sim is not None
-        model = exact_model(sim.subject, protocol, map_scale=map_scale)
-        devices.exo.zero = sim.exact_zero
-        trajectory = load_trajectory(
-            protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad
-        )
-        sup.arm(protocol.stimulation.frequency_hz)
-        ArmedRig(protocol, sup, paced=False).move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
-        sim.body.start_trial()
-        data = run_trial(
-            protocol, sup, ArmedRig(protocol, sup, paced=False).loop, condition, model, trajectory
-        )
-        sup.release()
-    return data
+from fesexo.trial.trajectory import PHASE_TASK
+from tests.exact_model import exact_trial
 
 
 def test_the_input_cost_shifts_to_the_exo_when_fes_falls_short(protocol: Protocol) -> None:
     ideal = protocol.derive({"rig.body.effects": []})
-    shifted = _trial(ideal, "mpc-fes", map_scale=3.0)
-    unshifted = _trial(ideal.derive({"control.mpc.error_threshold_deg": 45.0}), "mpc-fes", map_scale=3.0)
+    shifted = exact_trial(ideal, "mpc-fes", map_scale=3.0)
+    unshifted = exact_trial(ideal.derive({"control.mpc.error_threshold_deg": 45.0}), "mpc-fes", map_scale=3.0)
     task = shifted.phase == PHASE_TASK
     assert np.nanmax(shifted.cost_shift[task]) > 0.2  # it acted ...
     assert np.nanmax(unshifted.cost_shift[task]) == 0.0  # ... where the threshold is never reached

@@ -1,0 +1,43 @@
+"""The terminal side of many subjects at once (`fesexo study`, `fesexo sweep`): the executor's tasks
+with a progress row per subject, drawn from the tasks' own reports."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from fesexo.cli.ui import console
+from fesexo.workflow.cohort import Executor, SubjectTask, TaskReport, units_done
+
+
+def run_with_progress(executor: Executor, tasks: Sequence[SubjectTask], per_task: int) -> dict[str, str]:
+    """Run the tasks; each task's row shows its units done (calibration steps and trials) and what it
+    does now. Returns each label's error ('' for done)."""
+    width = max([8, *(len(t.label) for t in tasks)])
+    with Progress(
+        TextColumn(f"{{task.description:<{width}}}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[state]}"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
+        start = {t.label: units_done(t.path, t.subject) for t in tasks}
+        total = per_task * len(tasks)
+        overall = progress.add_task("all", total=total, completed=sum(start.values()), state="")
+        rows = {
+            t.label: progress.add_task(t.label, total=per_task, completed=start[t.label], state="waiting")
+            for t in tasks
+        }
+        done = dict(start)
+
+        def report(r: TaskReport) -> None:
+            if r.label not in rows:
+                return
+            done[r.label] = r.done
+            state = {"done": "[green]done[/]", "failed": "[red]failed[/]"}.get(r.state, r.state)
+            progress.update(rows[r.label], completed=r.done, state=f"{state} ({r.worker})")
+            progress.update(overall, completed=sum(done.values()))
+
+        return executor.run(tasks, report)
