@@ -12,10 +12,11 @@ QUICK: dict[str, Any] = {
     "calibration.gravity.move_s": 1.5,
     "calibration.gravity.settle_s": 0.5,
     "calibration.gravity.hold_s": 1.0,
-    "calibration.recruitment.pw_search_start_us": 20,
-    # steps of 5 µs: on a loaded host the onset can be measured a step late, and steps of 10 µs could
-    # leave the first measurable torque at the comfort limit (no range to calibrate)
-    "calibration.recruitment.pw_search_step_us": 5,
+    # from 10 µs in steps of 3 µs: coarser steps can find the first measurable torque only at a
+    # subject's comfort limit (no range to calibrate), all the more on a loaded host, where the onset
+    # can be measured a step late
+    "calibration.recruitment.pw_search_start_us": 10,
+    "calibration.recruitment.pw_search_step_us": 3,
     "calibration.recruitment.pw_search_train_s": 0.3,
     "calibration.recruitment.pw_search_rest_s": 0.3,
     "calibration.recruitment.conditioning_s": 0.5,
@@ -34,7 +35,7 @@ QUICK: dict[str, Any] = {
     "calibration.torque_map.rest_s": 1.0,
 }
 
-# ... and a session of it: one trial each of two conditions, 6 s of task after a 2 s lead-in
+# ... and a session of it: one trial each of two conditions, the 10 s task after a 2 s lead-in
 QUICK_SESSION: dict[str, Any] = {
     **QUICK,
     "schedule.conditions": ["pd", "mpc-fes"],
@@ -42,6 +43,5 @@ QUICK_SESSION: dict[str, Any] = {
     "schedule.inter_trial_rest_s": 2.0,
     "schedule.rest_after_trial": 1,
     "schedule.rest_s": 5.0,
-    "trajectory.duration_s": 6.0,
     "trajectory.lead_in_s": 2.0,
 }

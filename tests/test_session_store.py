@@ -98,3 +98,52 @@ def test_trial_samples_are_stored_compressed_and_read_back_identical(tmp_path: P
         assert np.array_equal(values, getattr(data, name), equal_nan=True), name  # lossless
     with h5py.File(tmp_path / "C01.h5", "r") as f:  # plain h5py reads it; long series are compressed
         assert f["trials/01/theta"].compression == "gzip" and f["trials/01/theta"].shuffle
+
+
+def test_a_time_base_and_reference_the_trials_share_are_stored_once_and_read_as_each_trials_own(
+    tmp_path: Path,
+) -> None:
+    import dataclasses
+
+    import numpy as np
+
+    from fesexo.workflow.trials import write_trial
+    from tests.analysis.synthetic import synthetic_trial
+
+    session = Session.create(tmp_path / "L01.h5", "L01", load_protocol(), {}, None)
+    rng = np.random.default_rng(1)
+    first = synthetic_trial("pd", 0.01, 1.0, rng)
+    second = synthetic_trial("mpc", 0.005, 1.0, rng)
+    second = dataclasses.replace(
+        second, t=first.t.copy(), phase=first.phase.copy(), theta_d=first.theta_d.copy()
+    )
+    other = dataclasses.replace(synthetic_trial("pd", 0.01, 1.0, rng), theta_d=first.theta_d + 1e-12)
+    for attempt, data in enumerate((first, second, other), start=1):
+        write_trial(session, attempt, attempt - 1, data, [])
+    arrays = session.trial_arrays()
+    for number, data in zip(("01", "02", "03"), (first, second, other), strict=True):
+        for name, values in arrays[number].items():
+            assert np.array_equal(values, getattr(data, name), equal_nan=True), (number, name)
+    with h5py.File(tmp_path / "L01.h5", "r") as f:  # plain h5py: one object behind both names
+        assert f["trials/02/theta_d"] == f["trials/01/theta_d"] and f["trials/02/t"] == f["trials/01/t"]
+        assert f["trials/03/theta_d"] != f["trials/01/theta_d"]  # other values: a dataset of its own
+        assert f["trials/02/theta"] != f["trials/01/theta"]
+
+
+def test_a_session_another_process_is_recording_is_refused_in_one_line(tmp_path: Path) -> None:
+    from tests.conftest import fesexo_cli
+
+    sessions = tmp_path / "sessions"
+    sessions.mkdir()
+    with store_module.recording(sessions / "K01.h5"), store_module.recording(sessions / "K01.h5"):  # nests
+        done = fesexo_cli("calibrate", "--subject", "K01", "--sessions", str(sessions), "--yes")
+    assert done.returncode == 2, done.stdout[-2000:] + done.stderr[-2000:]
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert (
+        len(lines) == 1
+        and f"being recorded by another process ({os.uname().nodename}:{os.getpid()})" in lines[0]
+    )
+    assert not (sessions / "K01.h5").exists()
+    # the lock ends with its holder: now the same command records the session
+    with store_module.recording(sessions / "K01.h5"):
+        pass

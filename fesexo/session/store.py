@@ -9,10 +9,12 @@ a consistent view. Readers need only h5py; every dataset carries its unit.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import re
 import shutil
+import socket
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -142,6 +144,51 @@ def _read_tree(group: h5py.Group) -> dict[str, Any]:
         if isinstance(item, h5py.Group):
             out[key] = _read_tree(item)
     return out
+
+
+_held: dict[Path, int] = {}  # sessions this process records now (recording() nests within a process)
+
+
+@contextmanager
+def recording(path: Path) -> Iterator[None]:
+    """While inside, this process is the only one recording the session at ``path``: an exclusive lock
+    on a file beside it (``.<name>.lock``, naming the holder), which the kernel releases when the
+    process ends, however it ends — a worker that died leaves its subject free for the next."""
+    key = Path(path).resolve()
+    if _held.get(key):
+        _held[key] += 1
+        try:
+            yield
+        finally:
+            _held[key] -= 1
+        return
+    lock = key.with_name(f".{key.name}.lock")
+    try:
+        key.parent.mkdir(parents=True, exist_ok=True)  # (the session's folder is made with its first file)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise SessionError(
+            f"cannot lock {path} for recording: {exc}", hint="give --sessions a folder you may write to"
+        ) from exc
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+            raise SessionError(
+                f"{key.name} is being recorded by another process ({holder})",
+                hint="a session is recorded by one process at a time: let the other finish or stop it, "
+                "then run again (it resumes)",
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{socket.gethostname()}:{os.getpid()}\n".encode(), 0)
+        _held[key] = 1
+        try:
+            yield
+        finally:
+            del _held[key]
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def subjects_in(folder: Path) -> list[str]:
@@ -682,7 +729,8 @@ class Session:
     ) -> None:
         """One trial attempt (its samples, see TRIAL_DATASETS, and attributes) and the events since the
         last write, in one atomic update; a simulated trial also keeps the simulator's truth at its
-        samples (TRUTH_DATASETS, evaluation only)."""
+        samples (TRUTH_DATASETS, evaluation only, as float32). The samples are stored losslessly: read
+        back, they are the values given."""
         missing = set(TRIAL_DATASETS) - set(arrays)
         if missing:
             raise ValueError(f"trial arrays lack {sorted(missing)}")
@@ -699,7 +747,9 @@ class Session:
             if truth:
                 hidden = g.create_group("truth")
                 for name, values in truth.items():
-                    _dataset(hidden, name, values, TRUTH_DATASETS[name])
+                    # float32: the simulator's state for evaluation (7 significant digits, far finer
+                    # than anything judged by it), at a third of float64's compressed size
+                    _dataset(hidden, name, np.asarray(values, dtype=np.float32), TRUTH_DATASETS[name])
             g.attrs.update({k: v for k, v in vars(info).items() if k != "number"})
             _append_events(f, events)
 

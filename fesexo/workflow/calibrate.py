@@ -40,7 +40,7 @@ from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.sim.subject import MUSCLE_SIGN, virtual_subject
 from fesexo.loop import Recording
 from fesexo.protocol import Protocol
-from fesexo.session.store import STEPS, RecruitmentRecord, Session, TorqueMapRecord
+from fesexo.session.store import STEPS, RecruitmentRecord, Session, TorqueMapRecord, recording
 from fesexo.trial.registry import check_controllers
 from fesexo.workflow.operator import Operator, Progress
 from fesexo.workflow.rig import connected_rig
@@ -85,6 +85,21 @@ def calibrate(
             "redo needs a step", hint="say which step to repeat, e.g. --step recruitment --redo"
         )
     check_controllers(protocol)  # a condition naming a controller that is not installed fails now
+    if path.exists():  # a bad, foreign or mismatched file is refused before anything is written
+        Session.open(path, subject).check_protocol(protocol)
+    with recording(path):  # one process records a session at a time
+        return _calibrate(path, subject, protocol, operator, step, wiring, redo)
+
+
+def _calibrate(
+    path: Path,
+    subject: str,
+    protocol: Protocol,
+    operator: Operator,
+    step: str | None,
+    wiring: Wiring | None,
+    redo: bool,
+) -> CalibrationResult:
     if path.exists():
         session = Session.open(path, subject)
         session.check_protocol(protocol)

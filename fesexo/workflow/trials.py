@@ -16,10 +16,10 @@ from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.trace import trace_path
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor
-from fesexo.session.store import Event, Session, TrialInfo
+from fesexo.session.store import Event, Session, TrialInfo, recording
 from fesexo.trial.model import load_subject_model
 from fesexo.trial.registry import check_controllers
-from fesexo.trial.runner import ARRAYS, TrialData, run_trial
+from fesexo.trial.runner import ARRAYS, SubjectModel, TrialData, run_trial
 from fesexo.trial.schedule import make_schedule, schedule_seed, trial_seed
 from fesexo.trial.trajectory import load_trajectory
 from fesexo.workflow.operator import Operator, Unattended
@@ -138,9 +138,26 @@ def run_schedule(
     file, named in each trial it covers."""
     check_condition(protocol, condition)
     check_controllers(protocol)  # every condition's controller found and its params valid, first
-    subject = session.subject_id
     session.check_protocol(protocol)  # before anything else is read: the session's own protocol
-    model = load_subject_model(session, protocol)
+    model = load_subject_model(session, protocol)  # refuses an incomplete calibration, naming the step
+    with recording(session.path):  # one process records a session at a time
+        return _run_schedule(
+            session, protocol, operator, model, condition, trials, realtime, wiring, wire_trace
+        )
+
+
+def _run_schedule(
+    session: Session,
+    protocol: Protocol,
+    operator: Operator,
+    model: SubjectModel,
+    condition: str | None,
+    trials: int | None,
+    realtime: bool,
+    wiring: Wiring | None,
+    wire_trace: str | None,
+) -> ScheduleResult:
+    subject = session.subject_id
     schedule, status = session.schedule(), session.slot_status()
     attempts = len(session.trials())
     sched = protocol.schedule

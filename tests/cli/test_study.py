@@ -12,17 +12,28 @@ from pathlib import Path
 import h5py
 import pytest
 
+from fesexo.protocol import Protocol
 from tests.conftest import fesexo_cli, write_protocol
+from tests.quick import QUICK_SESSION
 
 pytestmark = pytest.mark.slow
+CONDITIONS = ("pd", "pd-fes", "mpc", "mpc-fes")
 
 
-def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) -> None:
+def test_a_three_subject_study_completes_from_an_empty_folder(protocol: Protocol, tmp_path: Path) -> None:
+    """The README's first command, on a short session (tests/quick.py: the short calibration, each of
+    the four conditions twice) so CI can afford it; the default protocol's whole session is
+    tested in tests/cli/test_run.py, and `bench/study.py` times the default study itself."""
     sessions, out = tmp_path / "sessions", tmp_path / "reports"
+    quick = protocol.derive(
+        {**QUICK_SESSION, "schedule.conditions": list(CONDITIONS), "schedule.repetitions": 2}
+    )
     done = fesexo_cli(
         "study",
         "--subjects",
         "3",
+        "--protocol",
+        str(quick.save(tmp_path / "quick.toml")),
         "--sessions",
         str(sessions),
         "--out",
@@ -39,15 +50,15 @@ def test_a_three_subject_study_completes_from_an_empty_folder(tmp_path: Path) ->
         with h5py.File(f, "r") as h:
             assert sorted(h["calibration"]) == ["gravity", "recruitment", "torque_map", "zero"]
             statuses = [g.attrs["status"] for g in h["trials"].values()]
-            assert statuses.count("complete") == 20
+            assert statuses.count("complete") == 2 * len(CONDITIONS)
     report = fesexo_cli("report", "--sessions", str(sessions), "--out", str(out), "--json", timeout_s=300)
     assert report.returncode == 0, report.stderr
     doc = json.loads(report.stdout)
     assert doc["n_subjects_in_group"] == 3
     for measure in ("mean_sq_tau_exo_nm2", "rms_error_deg"):
-        assert set(doc["group"][measure]["per_condition"]) == {"pd", "pd-fes", "mpc", "mpc-fes"}
+        assert set(doc["group"][measure]["per_condition"]) == set(CONDITIONS)
     for s in doc["subjects"]:
-        assert all(s["conditions"][c]["complete_trials"] == 5 for c in ("pd", "pd-fes", "mpc", "mpc-fes"))
+        assert all(s["conditions"][c]["complete_trials"] == 2 for c in CONDITIONS)
     assert all(
         (out / f"{name}.{ext}").stat().st_size > 0
         for name in ("position", "torque", "outcomes")

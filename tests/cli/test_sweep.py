@@ -83,29 +83,20 @@ def test_a_bad_sweep_key_is_one_line_before_anything_is_written(tmp_path: Path) 
 
 
 @pytest.mark.slow
-def test_a_sweep_runs_locally_and_a_rerun_does_only_what_is_missing(
+def test_a_sweep_runs_locally_and_its_rerun_on_a_dask_cluster_survives_a_worker_killed_mid_subject(
     protocol: Protocol, tmp_path: Path
 ) -> None:
+    """Locally first (two worker processes); then two of its subjects' sessions are lost, and the rerun
+    on a two-worker LocalCluster does only those two, while one of its workers is killed mid-subject:
+    that subject is rerun by the other worker, and every session ends whole and complete."""
+    distributed = pytest.importorskip("distributed")
     quick, folder = _quick(protocol, tmp_path), tmp_path / "sweep"
     done = fesexo_cli(*_sweep(quick, folder, "--jobs", "2"), timeout_s=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     _check_complete(folder, protocol)
-    # a lost session of one point is redone, nothing else is touched
-    (folder / POINTS[1] / "sessions" / "V02.h5").unlink()
+    for subject in SUBJECTS:
+        (folder / POINTS[1] / "sessions" / f"{subject}.h5").unlink()
     kept = {p: p.stat().st_mtime_ns for p in folder.glob("*/sessions/*.h5")}
-    again = fesexo_cli(*_sweep(quick, folder, "--jobs", "2"), timeout_s=600)
-    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
-    assert "3 of 4 already done" in again.stdout
-    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())
-    _check_complete(folder, protocol)
-
-
-@pytest.mark.slow
-def test_a_sweep_on_a_dask_cluster_survives_a_worker_killed_mid_subject(
-    protocol: Protocol, tmp_path: Path
-) -> None:
-    distributed = pytest.importorskip("distributed")
-    quick, folder = _quick(protocol, tmp_path), tmp_path / "sweep"
     with (
         distributed.LocalCluster(
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=40
@@ -120,10 +111,12 @@ def test_a_sweep_on_a_dask_cluster_survives_a_worker_killed_mid_subject(
         # once a subject is part-way (its session file has a finished step), kill the worker running it
         deadline, victim = time.monotonic() + 300, None
         while victim is None and time.monotonic() < deadline and proc.poll() is None:
-            busy = {w: tasks for w, tasks in client.processing().items() if tasks}
-            started = [p for p in folder.glob("*/sessions/*.h5") if units_done(p, p.stem) >= 2]
+            busy = [w for w, tasks in client.processing().items() if tasks]
+            started = [
+                p for p in (folder / POINTS[1] / "sessions").glob("*.h5") if units_done(p, p.stem) >= 2
+            ]
             if busy and started:
-                victim = next(iter(busy))
+                victim = busy[0]
             else:
                 time.sleep(0.2)
         assert victim is not None, "no task got under way"
@@ -131,9 +124,8 @@ def test_a_sweep_on_a_dask_cluster_survives_a_worker_killed_mid_subject(
         os.kill(pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, out[-3000:] + err[-3000:]
-    # the tasks' own progress reports: every subject done, none by the killed worker (its subject was
-    # rerun by another)
-    assert (
-        "on the Dask cluster at" in out and out.count("done (tcp://") == 4 and f"done ({victim})" not in out
-    )
+    assert "2 of 4 already done" in out and "on the Dask cluster at" in out
+    # the tasks' own progress reports: both subjects done, neither by the killed worker
+    assert out.count("done (tcp://") == 2 and f"done ({victim})" not in out
+    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # the rest untouched
     _check_complete(folder, protocol)
