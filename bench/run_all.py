@@ -10,8 +10,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench import calibration_and_report, lockstep_throughput, mpc_solvers, realtime_loop, study
+from bench import calibration_and_report, lockstep_throughput, mpc_solvers, realtime_loop, session_size, study
 
 if __name__ == "__main__":
-    for bench in (mpc_solvers, lockstep_throughput, realtime_loop, study, calibration_and_report):
+    for bench in (
+        mpc_solvers,
+        lockstep_throughput,
+        realtime_loop,
+        study,
+        calibration_and_report,
+        session_size,
+    ):
         bench.main()

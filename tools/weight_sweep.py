@@ -7,6 +7,8 @@ Every subject runs one trial of each condition at each point, from a rested arm,
 rig's full driver stack (``run_trial``, as ``fesexo run`` runs it, without writing a session). The
 subjects' calibrations come from existing session files (``--sessions``, e.g. an ablation's), so the
 sweep measures the controllers, not calibration. Writes the rows as JSON and the figure as PNG.
+(`fesexo sweep` sweeps any protocol key, each point's subjects calibrated anew, locally or on a Dask
+cluster; this tool reuses calibrations for a quick look at the weights.)
 
     python tools/weight_sweep.py --sessions ABLATION/all/sessions --subjects V01 V02 V03 V04 \\
         --grid r_m_exo=3,10,30 --grid r_du_fes=1,10,100 --out docs/figures/weight-sweep
@@ -24,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from fesexo.analysis.sweep import at_rms, pareto
 from fesexo.protocol import Protocol, load_protocol
 from fesexo.session.store import Session, session_path
 from fesexo.workflow.trials import lone_trial
@@ -45,21 +48,6 @@ def one_trial(sessions: str, subject: str, condition: str, point: dict[str, floa
     data = lone_trial(session, point_protocol(session.protocol(), point), condition)
     return {"subject": subject, "condition": condition, **point, "status": data.status,
             "rms_error_deg": data.rms_error_deg, "mean_sq_tau_exo_nm2": data.mean_sq_tau_exo}  # fmt: skip
-
-
-def pareto(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    """The (RMS, τ²) points no other point beats on both, by increasing RMS."""
-    front: list[tuple[float, float]] = []
-    for rms, sq in sorted(points):
-        if not front or sq < front[-1][1]:
-            front.append((rms, sq))
-    return front
-
-
-def at_rms(front: list[tuple[float, float]], rms: float) -> float:
-    """τ² on a front at this RMS error (linear between its points; NaN outside them)."""
-    xs, ys = zip(*front, strict=True)
-    return float(np.interp(rms, xs, ys)) if xs[0] <= rms <= xs[-1] else float("nan")
 
 
 def summarize(rows: list[dict[str, Any]], keys: list[str]) -> dict[str, Any]:

@@ -73,6 +73,29 @@ def point_means(rows: Any) -> Any:
     return means.reset_index()
 
 
+def matched_rms(rows: Any, steps: int = 5) -> Any:
+    """The conditions compared at matched accuracy: at RMS errors every condition's front reaches
+    (``steps`` of them across the range the fronts share), each front's squared exo torque there
+    (linear between its points). Empty where the fronts share no range of RMS error."""
+    import pandas as pd
+
+    means = point_means(rows)
+    fronts = {
+        str(condition): pareto(list(zip(mine["rms_error_deg"], mine["mean_sq_tau_exo_nm2"], strict=True)))
+        for condition, mine in means.groupby("condition", sort=False)
+    }
+    if not fronts:
+        return pd.DataFrame(columns=["rms_error_deg"])
+    lo = max(front[0][0] for front in fronts.values())
+    hi = min(front[-1][0] for front in fronts.values())
+    if lo > hi:
+        return pd.DataFrame(columns=["rms_error_deg", *fronts])
+    grid = np.linspace(lo, hi, steps) if hi > lo else np.array([lo])
+    return pd.DataFrame(
+        [{"rms_error_deg": float(r), **{c: at_rms(f, float(r)) for c, f in fronts.items()}} for r in grid]
+    )
+
+
 def pareto_figure(rows: Any, title: str = "Sweep: each point's mean over the subjects") -> Figure:
     """Squared exo torque against RMS error, a colour per condition: every point, its front joined."""
     means = point_means(rows)

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from fesexo.analysis.sweep import pareto, pareto_figure, point_means, sweep_rows
+from fesexo.analysis.sweep import matched_rms, pareto, pareto_figure, point_means, sweep_rows
 from fesexo.cli.cohort import run_with_progress
 from fesexo.cli.ui import console, err_console, guarded
 from fesexo.errors import ConfigError, SessionError
@@ -61,7 +61,13 @@ def run_sweep(
     figure = pareto_figure(rows, f"Sweep over {keys}")
     figure.savefig(root / "pareto.png", dpi=150)
     console.print(_means_table(point_means(rows)))
-    console.print(f"summary: {root / 'summary.csv'}   figure: {root / 'pareto.png'}")
+    matched = matched_rms(rows)
+    matched.to_csv(root / "matched.csv", index=False)
+    if matched.empty:
+        console.print("matched accuracy: the conditions' fronts share no range of RMS error (see pareto.png)")
+    else:
+        console.print(_matched_table(matched))
+    console.print(f"summary: {root / 'summary.csv'}, {root / 'matched.csv'}   figure: {root / 'pareto.png'}")
     return 2 if errors else 0
 
 
@@ -75,6 +81,15 @@ def _means_table(means: Any) -> Table:
         for row, (rms, sq) in zip(mine.itertuples(), xy, strict=True):
             star = " *" if (rms, sq) in front else ""
             table.add_row(str(condition), f"{row.point}{star}", str(row.subjects), f"{sq:.3f}", f"{rms:.3f}")
+    return table
+
+
+def _matched_table(matched: Any) -> Table:
+    table = Table(title="At matched accuracy: each condition's front, τ_exo² (N²·m²) at the same RMS error")
+    for column in matched.columns:
+        table.add_column("RMS error (°)" if column == "rms_error_deg" else str(column), justify="right")
+    for record in matched.to_dict("records"):
+        table.add_row(*(f"{value:.3f}" for value in record.values()))
     return table
 
 
