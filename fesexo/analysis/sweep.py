@@ -74,9 +74,10 @@ def point_means(rows: Any) -> Any:
 
 
 def matched_rms(rows: Any, steps: int = 5) -> Any:
-    """The conditions compared at matched accuracy: at RMS errors every condition's front reaches
-    (``steps`` of them across the range the fronts share), each front's squared exo torque there
-    (linear between its points). Empty where the fronts share no range of RMS error."""
+    """The conditions compared at matched accuracy, two at a time: for each pair whose fronts share a
+    range of RMS error, ``steps`` RMS errors across it and each front's squared exo torque there
+    (linear between its points). A pandas DataFrame (condition, other, rms_error_deg,
+    mean_sq_tau_exo_nm2, other_mean_sq_tau_exo_nm2); empty where no two fronts overlap."""
     import pandas as pd
 
     means = point_means(rows)
@@ -84,16 +85,20 @@ def matched_rms(rows: Any, steps: int = 5) -> Any:
         str(condition): pareto(list(zip(mine["rms_error_deg"], mine["mean_sq_tau_exo_nm2"], strict=True)))
         for condition, mine in means.groupby("condition", sort=False)
     }
-    if not fronts:
-        return pd.DataFrame(columns=["rms_error_deg"])
-    lo = max(front[0][0] for front in fronts.values())
-    hi = min(front[-1][0] for front in fronts.values())
-    if lo > hi:
-        return pd.DataFrame(columns=["rms_error_deg", *fronts])
-    grid = np.linspace(lo, hi, steps) if hi > lo else np.array([lo])
-    return pd.DataFrame(
-        [{"rms_error_deg": float(r), **{c: at_rms(f, float(r)) for c, f in fronts.items()}} for r in grid]
-    )
+    out: list[dict[str, Any]] = []
+    names = list(fronts)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            lo = max(fronts[a][0][0], fronts[b][0][0])
+            hi = min(fronts[a][-1][0], fronts[b][-1][0])
+            if lo > hi:
+                continue
+            for rms in np.linspace(lo, hi, steps) if hi > lo else [lo]:
+                out.append({"condition": a, "other": b, "rms_error_deg": float(rms),
+                            "mean_sq_tau_exo_nm2": at_rms(fronts[a], float(rms)),
+                            "other_mean_sq_tau_exo_nm2": at_rms(fronts[b], float(rms))})  # fmt: skip
+    columns = ["condition", "other", "rms_error_deg", "mean_sq_tau_exo_nm2", "other_mean_sq_tau_exo_nm2"]
+    return pd.DataFrame(out, columns=columns)
 
 
 def pareto_figure(rows: Any, title: str = "Sweep: each point's mean over the subjects") -> Figure:

@@ -64,7 +64,9 @@ def run_sweep(
     matched = matched_rms(rows)
     matched.to_csv(root / "matched.csv", index=False)
     if matched.empty:
-        console.print("matched accuracy: the conditions' fronts share no range of RMS error (see pareto.png)")
+        console.print(
+            "matched accuracy: no two conditions' fronts share a range of RMS error (see pareto.png)"
+        )
     else:
         console.print(_matched_table(matched))
     console.print(f"summary: {root / 'summary.csv'}, {root / 'matched.csv'}   figure: {root / 'pareto.png'}")
@@ -85,11 +87,12 @@ def _means_table(means: Any) -> Table:
 
 
 def _matched_table(matched: Any) -> Table:
-    table = Table(title="At matched accuracy: each condition's front, τ_exo² (N²·m²) at the same RMS error")
-    for column in matched.columns:
-        table.add_column("RMS error (°)" if column == "rms_error_deg" else str(column), justify="right")
-    for record in matched.to_dict("records"):
-        table.add_row(*(f"{value:.3f}" for value in record.values()))
+    table = Table(title="At matched accuracy: two conditions' fronts read at the same RMS error")
+    for column in ("condition", "other", "RMS error (°)", "τ_exo² (N²·m²)", "other's τ_exo² (N²·m²)"):
+        table.add_column(column, justify="left" if column in ("condition", "other") else "right")
+    for r in matched.to_dict("records"):
+        numbers = (r["rms_error_deg"], r["mean_sq_tau_exo_nm2"], r["other_mean_sq_tau_exo_nm2"])
+        table.add_row(r["condition"], r["other"], *(f"{x:.3f}" for x in numbers))
     return table
 
 

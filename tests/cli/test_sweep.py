@@ -57,7 +57,7 @@ def _check_complete(folder: Path, protocol: Protocol) -> None:
     assert {r["control.mpc.r_du_fes"] for r in rows} == {"10", "100"}
     assert all(float(r["mean_sq_tau_exo_nm2"]) > 0 and float(r["rms_error_deg"]) > 0 for r in rows)
     assert (folder / "pareto.png").stat().st_size > 10_000
-    assert (folder / "matched.csv").read_text().startswith("rms_error_deg,pd,mpc-fes")
+    assert (folder / "matched.csv").read_text().startswith("condition,other,rms_error_deg,")
 
 
 def test_grid_and_listed_points_are_parsed_as_toml_values_and_named_for_their_changes() -> None:
