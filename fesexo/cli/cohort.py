@@ -4,11 +4,23 @@ with a progress row per subject, drawn from the tasks' own reports."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Annotated
 
+import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from fesexo.cli.ui import console
 from fesexo.workflow.cohort import Executor, SubjectTask, TaskReport, units_done
+
+# `--scheduler` of `fesexo study` and `fesexo sweep`
+SchedulerOption = Annotated[
+    str | None,
+    typer.Option(
+        "--scheduler",
+        help="Run the subjects' tasks on the Dask cluster of this scheduler (tcp://HOST:8786); the "
+        "sessions folder must be on storage its workers share. Needs fesexo[cluster].",
+    ),
+]
 
 
 def run_with_progress(executor: Executor, tasks: Sequence[SubjectTask], per_task: int) -> dict[str, str]:

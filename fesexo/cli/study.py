@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from fesexo.cli.cohort import run_with_progress
+from fesexo.cli.cohort import SchedulerOption, run_with_progress
 from fesexo.cli.report import produce_report, report_folder
 from fesexo.cli.ui import console, err_console, guarded
 from fesexo.errors import ConfigError, SessionError
@@ -87,14 +87,7 @@ def study(
         Path | None,
         typer.Option("--out", help="Folder for the report's figures (default: report/ beside the sessions)."),
     ] = None,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            "--scheduler",
-            help="Run the subjects on the Dask cluster of this scheduler (tcp://HOST:8786); the sessions "
-            "folder must be on storage its workers share. Needs fesexo[cluster].",
-        ),
-    ] = None,
+    scheduler: SchedulerOption = None,
 ) -> None:
     """Run a whole virtual study on the simulated rig (calibration and 20 trials per subject), then report."""
     code = guarded(run_study)(

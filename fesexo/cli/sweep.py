@@ -12,7 +12,7 @@ import typer
 from rich.table import Table
 
 from fesexo.analysis.sweep import matched_rms, pareto, pareto_figure, point_means, sweep_rows
-from fesexo.cli.cohort import run_with_progress
+from fesexo.cli.cohort import SchedulerOption, run_with_progress
 from fesexo.cli.ui import console, err_console, guarded
 from fesexo.errors import ConfigError, SessionError
 from fesexo.protocol import load_protocol
@@ -119,14 +119,7 @@ def sweep(
         int | None, typer.Option("--jobs", min=1, help="Local worker processes (default: the cores).")
     ] = None,
     protocol_file: Annotated[Path | None, typer.Option("--protocol", help="Base protocol TOML file.")] = None,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            "--scheduler",
-            help="Run the tasks on the Dask cluster of this scheduler (tcp://HOST:8786); the sweep's folder "
-            "must be on storage its workers share. Needs fesexo[cluster].",
-        ),
-    ] = None,
+    scheduler: SchedulerOption = None,
 ) -> None:
     """Sweep protocol changes over a virtual cohort (local or on a Dask cluster): summary, Pareto figure.
 

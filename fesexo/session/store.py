@@ -97,11 +97,10 @@ def _content_sha256(data: Any) -> str:
     return hashlib.sha256(array.dtype.str.encode() + array.tobytes()).hexdigest()
 
 
-def _link_same(trials: h5py.Group, g: h5py.Group, name: str, data: Any) -> bool:
-    """Where an earlier trial holds exactly these values under ``name`` (the trial's time base and
-    reference are the session's), the new trial's dataset is a hard link to it: stored once, read
-    as its own by plain h5py."""
-    digest = _content_sha256(data)
+def _link_same(trials: h5py.Group, g: h5py.Group, name: str, digest: str) -> bool:
+    """Where an earlier trial holds exactly these values (``digest``: their _content_sha256) under
+    ``name`` (the trial's time base and reference are the session's), the new trial's dataset is a
+    hard link to it: stored once, read as its own by plain h5py."""
     for other in trials.values():
         if other.name != g.name and name in other and other[name].attrs.get("content_sha256") == digest:
             g[name] = other[name]
@@ -739,11 +738,12 @@ class Session:
             trials = f.require_group("trials")
             g = trials.create_group(f"{attempt:02d}")
             for name, unit in TRIAL_DATASETS.items():
-                if name in SHARED_TRIAL_DATASETS and _link_same(trials, g, name, arrays[name]):
+                if name not in SHARED_TRIAL_DATASETS:
+                    _dataset(g, name, arrays[name], unit)
                     continue
-                ds = _dataset(g, name, arrays[name], unit)
-                if name in SHARED_TRIAL_DATASETS:
-                    ds.attrs["content_sha256"] = _content_sha256(arrays[name])
+                digest = _content_sha256(arrays[name])
+                if not _link_same(trials, g, name, digest):
+                    _dataset(g, name, arrays[name], unit).attrs["content_sha256"] = digest
             if truth:
                 hidden = g.create_group("truth")
                 for name, values in truth.items():

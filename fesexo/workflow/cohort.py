@@ -184,8 +184,6 @@ class LocalExecutor:
             while len(results) < len(tasks):
                 _drain_local(outbox, report, results, workers)
                 for i, w in enumerate(workers):
-                    if w.task is not None and w.task.label in results:
-                        w.task = None
                     if not w.process.is_alive():
                         if w.task is not None:  # it died with a subject in its hands
                             label = w.task.label
