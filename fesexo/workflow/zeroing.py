@@ -38,14 +38,16 @@ def _at_reference(
         "goniometer or the exo's reference mark); ready?"
     )
     if sim is not None:  # the virtual subject's arm is put there by the simulated operator's hands
-        sim.place_arm(protocol.rig.exo.reference_posture_rad)
-        operator.say(f"simulated rig: the arm is held at the reference posture, {where}")
+        with sim.arm_held_at(protocol.rig.exo.reference_posture_rad):
+            operator.say(f"simulated rig: the arm is held at the reference posture, {where}")
+            readings = devices.exo.read_positions_rad(READINGS)
     elif not operator.confirm(question, default=True):
         raise OperatorStop(
             "the joint was not put at the reference posture",
             hint="rerun the command when the arm can be held at the reference posture",
         )
-    readings = devices.exo.read_positions_rad(READINGS)
+    else:
+        readings = devices.exo.read_positions_rad(READINGS)
     if max(readings) - min(readings) > STILL_SPREAD_RAD:
         raise CalibrationError(
             f"the drive's readings at the reference posture spread over "

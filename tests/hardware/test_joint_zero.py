@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -89,6 +90,32 @@ def test_zeroed_at_the_reference_the_drive_reports_the_joint_and_takes_joint_tor
         sup.release()
     finally:
         devices.close()
+
+
+@pytest.mark.realtime
+def test_the_simulated_operator_holds_the_arm_still_however_long_the_readings_take(
+    geared: Protocol, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On the wall clock a loaded host can spread the zeroing's readings over a fifth of a second;
+    the relaxed arm must not fall meanwhile (a person holds it still at the reference posture)."""
+    with SimulatedRig(geared, "S01", clock="realtime", power_up_offset_rad=OFFSET_RAD) as rig:
+        devices = open_devices(geared, rig)
+        try:
+            one_at_a_time = devices.exo.read_positions_rad
+
+            def slowly(readings: int = 20) -> list[float]:
+                got = []
+                for _ in range(readings):
+                    got += one_at_a_time(1)
+                    time.sleep(0.01)
+                return got
+
+            monkeypatch.setattr(devices.exo, "read_positions_rad", slowly)
+            zero, spread = take_zero(geared, devices, rig, Unattended())
+            assert spread < math.radians(0.05)
+            assert zero.drive_rad_at_reference == pytest.approx(OFFSET_RAD, abs=1e-3)
+        finally:
+            devices.close()
 
 
 def test_the_drive_refuses_to_arm_without_a_zero(geared: Protocol, rig: SimulatedRig) -> None:

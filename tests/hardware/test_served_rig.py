@@ -77,13 +77,17 @@ def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
             proc.kill()
 
 
+ATTEMPTS = 3  # a command and up to two reruns, as an operator would after deadline stops
+
+
 def _resuming(*args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
-    """A wizard command, rerun once if a deadline safety stop ended it: on the wall clock a loaded
-    host can miss the 1 kHz loop's deadlines (the supervisor stopping the rig then is the envelope
+    """A wizard command, rerun if a deadline safety stop ended it: on the wall clock a loaded host
+    can miss the 1 kHz loop's deadlines (the supervisor stopping the rig then is the envelope
     working), and the operator's answer is to rerun, which resumes where it stopped."""
-    done = fesexo_cli(*args, answers=answers)
-    if done.returncode == 3 and "safety stop (deadline)" in done.stderr:
+    for _ in range(ATTEMPTS):
         done = fesexo_cli(*args, answers=answers)
+        if not (done.returncode == 3 and "safety stop (deadline)" in done.stderr):
+            break
     return done
 
 
@@ -127,29 +131,34 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
         gravity = _resuming("calibrate", *common, "--step", "gravity", *served.wiring())
         assert gravity.returncode == 0, gravity.stdout[-3000:] + gravity.stderr[-3000:]
         assert "joint zeroed at 0°" in gravity.stdout or "done so far: zero" in gravity.stdout
-        frames_calibrating = len(heard)
-        assert frames_calibrating > 5_000  # 1 kHz command and reply through the gravity holds
-        rest = _resuming("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
-        assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
-        assert "calibration of S41 complete" in rest.stdout
-        # python-can's own logger on the channel, as the served rig says to watch it
-        logged = tmp_path / "trial.asc"
-        logger = subprocess.Popen(
-            [sys.executable, "-m", "can.logger", *served.viewer_args, "-f", str(logged)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
+    finally:
+        notifier.stop()
+        listener.shutdown()
+    # 1 kHz command and reply through the gravity holds, to the drive and from it
+    assert len(heard) > 5_000
+    assert {0, protocol.rig.exo.motor_id} <= {m.arbitration_id for m in heard}
+    # (the listener is gone before the longest step: on two cores its receiving competes with the
+    # rig's loops for the CPU; python-can's logger watches the trial below)
+    rest = _resuming("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
+    assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
+    assert "calibration of S41 complete" in rest.stdout
+    # python-can's own logger on the channel, as the served rig says to watch it
+    logged = tmp_path / "trial.asc"
+    logger = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", *served.viewer_args, "-f", str(logged)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
         checked = fesexo_cli("rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
         assert checked.returncode == 0, checked.stdout[-3000:] + checked.stderr[-3000:]
         assert "held" in checked.stdout and "acknowledged" in checked.stdout
         trial = _resuming("run", *common, "--condition", "pd", *served.wiring())
         assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
+    finally:
         logger.send_signal(signal.SIGINT)
         logger.communicate(timeout=15)
-    finally:
-        notifier.stop()
-        listener.shutdown()
     session = Session.open(sessions / f"{SUBJECT}.h5")
     info = session.trials()[-1]  # (an attempt a deadline stop aborted stays in the file, as aborted)
     assert info.condition == "pd" and info.status == "complete"
@@ -161,12 +170,9 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     assert "connected" in kinds and "joint-zero" in kinds
     connected = [d for _, k, d in session.events() if k == "connected"]
     assert all(f"udp_multicast:{served.group}" in d and served.port in d for d in connected)
-    # the traffic was on the shared group: commands to the drive and its replies
-    ids = {m.arbitration_id for m in heard}
-    assert {0, protocol.rig.exo.motor_id} <= ids
-    assert len(heard) > frames_calibrating + 20_000  # the rest of calibration and a 13 s trial at 1 kHz
-    logged_frames = sum(1 for _ in can.ASCReader(str(logged)))
-    assert logged_frames > 20_000  # the rig check and the trial, as can.logger saw them
+    logged_frames = list(can.ASCReader(str(logged)))
+    assert len(logged_frames) > 20_000  # the rig check and the trial, as can.logger saw them
+    assert {0, protocol.rig.exo.motor_id} <= {m.arbitration_id for m in logged_frames}
 
 
 def test_a_wiring_override_on_a_simulated_rig_is_refused_in_one_line(tmp_path: Path) -> None:

@@ -10,13 +10,14 @@ Clocks: ``lockstep`` advances simulated time by one control period per motor set
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import os
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import TracebackType
 
 import can
@@ -159,10 +160,18 @@ class SimulatedRig:
         is not the zeroing step; a session takes its own)."""
         return self.mount
 
-    def place_arm(self, theta_rad: float) -> None:
-        """The operator moves the relaxed arm to this angle and holds it still (the zeroing posture)."""
+    @contextlib.contextmanager
+    def arm_held_at(self, theta_rad: float) -> Iterator[None]:
+        """The operator moves the relaxed arm to this angle and holds it still while the drive is
+        released (the zeroing posture), however long the readings take on the wall clock."""
         with self.lock:
             self.body.place(theta_rad)
+            before, self.motor.held_at_rad = self.motor.held_at_rad, theta_rad
+        try:
+            yield
+        finally:
+            with self.lock:
+                self.motor.held_at_rad = before
 
     @property
     def stimulator_port(self) -> str:
