@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cached_property
 from types import SimpleNamespace
@@ -93,6 +94,34 @@ def acceleration(
     if p.stops is not None:
         torque = torque + stop_torque(theta, theta_dot, p.stops, xp)
     return torque / p.inertia_kgm2
+
+
+def float_acceleration(p: PlantParams) -> Callable[[float, float, float, float], float]:
+    """``acceleration(θ, θ̇, τ_exo, τ_fes, p)`` on floats, the plant's constants bound once: the same
+    operations in the same order, so the same numbers, for the simulator's 1 kHz step (a test holds
+    the two equal)."""
+    fk, fv, gain, rest, inertia = (
+        p.friction_kinetic_nm, p.friction_viscous_nms, p.gravity_gain_nm, p.theta_rest_rad, p.inertia_kgm2
+    )  # fmt: skip
+    tanh, sin, g = math.tanh, math.sin, FRICTION_TANH_GAIN
+    stops = p.stops
+    if stops is None:
+
+        def free(theta: float, theta_dot: float, tau_exo: float, tau_fes: float) -> float:
+            return (
+                tau_exo + tau_fes - fk * tanh(g * theta_dot) - fv * theta_dot + -gain * sin(theta - rest)
+            ) / inertia
+
+        return free
+    lo, hi, k, d = stops.theta_min_rad, stops.theta_max_rad, stops.stiffness_nm_per_rad, stops.damping_nms
+
+    def stopped(theta: float, theta_dot: float, tau_exo: float, tau_fes: float) -> float:
+        torque = tau_exo + tau_fes - fk * tanh(g * theta_dot) - fv * theta_dot + -gain * sin(theta - rest)
+        over = max(theta - hi, 0.0)
+        under = min(theta - lo, 0.0)
+        return (torque + (-k * (over + under) - d * theta_dot * min(1.0, (over - under) * 1e4))) / inertia
+
+    return stopped
 
 
 def rk4_step(

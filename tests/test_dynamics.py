@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
@@ -16,6 +16,7 @@ from fesexo.dynamics import (
     PlantParams,
     acceleration,
     casadi_dynamics,
+    float_acceleration,
     gravity_torque,
     linearize,
     rk4_step,
@@ -174,3 +175,27 @@ def test_rk4_step_with_end_stops_is_exactly_the_textbook_step(
         assert rk4_step(theta, theta_dot, tau_exo, tau_fes, p, dt) == _textbook_rk4(
             theta, theta_dot, tau_exo, tau_fes, p, dt
         )
+
+
+_FLOATS = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@given(
+    theta=st.floats(-3.0, 3.0),
+    theta_dot=st.floats(-50.0, 50.0),
+    tau_exo=_FLOATS,
+    tau_fes=_FLOATS,
+    stopped=st.booleans(),
+)
+@example(theta=math.radians(25.0) + 5e-5, theta_dot=0.3, tau_exo=0.0, tau_fes=0.0, stopped=True)  # barely in
+@example(theta=math.radians(-70.0) - 0.2, theta_dot=-2.0, tau_exo=1.0, tau_fes=0.0, stopped=True)
+def test_the_simulators_float_acceleration_is_the_plant_expression_bit_for_bit(
+    theta: float, theta_dot: float, tau_exo: float, tau_fes: float, stopped: bool
+) -> None:
+    """The simulator's step binds the plant once (float_acceleration); it must compute exactly what
+    the one plant expression computes, or the virtual arm would drift from the model it documents."""
+    stops = JointStops(math.radians(-70.0), math.radians(25.0)) if stopped else None
+    p = PlantParams(0.09, 2.3, math.radians(-60.0), 0.12, 0.05, stops)
+    assert float_acceleration(p)(theta, theta_dot, tau_exo, tau_fes) == acceleration(
+        theta, theta_dot, tau_exo, tau_fes, p
+    )

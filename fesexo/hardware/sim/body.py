@@ -26,7 +26,7 @@ from fesexo.dynamics import (
     JointStops,
     MuscleDynamics,
     PlantParams,
-    acceleration,
+    float_acceleration,
     gravity_torque,
     rk4_step,
     stop_torque,
@@ -183,6 +183,10 @@ class Body:
                                  subject.exo.friction_viscous_nms, stops)  # fmt: skip
         self._arm = PlantParams(
             subject.arm_inertia_kgm2, subject.gravity_gain_nm, subject.theta_rest_rad, 0.0, 0.0
+        )
+        self._link_acceleration, self._arm_acceleration = (
+            float_acceleration(self._link),
+            float_acceleration(self._arm),
         )
         self._k_nm_per_rad = subject.interface.stiffness_nm_per_rad
         self._c_nms = subject.interface_damping_nms
@@ -347,25 +351,23 @@ class Body:
     def _coupled_step(self, tau_motor_nm: float, tau_arm_nm: float) -> None:
         """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held); a link
         held by static friction stays put while the forearm moves on the cuff."""
-        k, c, link, arm, dt = self._k_nm_per_rad, self._c_nms, self._link, self._arm, self.dt_s
+        k, c, link, dt = self._k_nm_per_rad, self._c_nms, self._link, self.dt_s
+        link_acc, arm_acc = self._link_acceleration, self._arm_acceleration
         q, w, a, v = self.link_theta_rad, self.link_theta_dot_rad_s, self.theta_rad, self.theta_dot_rad_s
         held = self.stuck and self._transmission is not None
-
-        def rates(q: float, w: float, a: float, v: float) -> tuple[float, float]:
-            cuff = k * (q - a) + c * (w - v)  # what the cuff passes from the link to the forearm
-            return (
-                0.0 if held else acceleration(q, w, tau_motor_nm, -cuff, link),
-                acceleration(a, v, cuff, tau_arm_nm, arm),
-            )
-
+        # the four stages' rates; the cuff passes k (q − a) + c (w − v) from the link to the forearm
         h = 0.5 * dt
-        dw1, dv1 = rates(q, w, a, v)
+        cuff = k * (q - a) + c * (w - v)
+        dw1, dv1 = 0.0 if held else link_acc(q, w, tau_motor_nm, -cuff), arm_acc(a, v, cuff, tau_arm_nm)
         q2, w2, a2, v2 = q + h * w, w + h * dw1, a + h * v, v + h * dv1
-        dw2, dv2 = rates(q2, w2, a2, v2)
+        cuff = k * (q2 - a2) + c * (w2 - v2)
+        dw2, dv2 = 0.0 if held else link_acc(q2, w2, tau_motor_nm, -cuff), arm_acc(a2, v2, cuff, tau_arm_nm)
         q3, w3, a3, v3 = q + h * w2, w + h * dw2, a + h * v2, v + h * dv2
-        dw3, dv3 = rates(q3, w3, a3, v3)
+        cuff = k * (q3 - a3) + c * (w3 - v3)
+        dw3, dv3 = 0.0 if held else link_acc(q3, w3, tau_motor_nm, -cuff), arm_acc(a3, v3, cuff, tau_arm_nm)
         q4, w4, a4, v4 = q + dt * w3, w + dt * dw3, a + dt * v3, v + dt * dv3
-        dw4, dv4 = rates(q4, w4, a4, v4)
+        cuff = k * (q4 - a4) + c * (w4 - v4)
+        dw4, dv4 = 0.0 if held else link_acc(q4, w4, tau_motor_nm, -cuff), arm_acc(a4, v4, cuff, tau_arm_nm)
         new_q = q + dt / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)
         new_w = w + dt / 6.0 * (dw1 + 2.0 * dw2 + 2.0 * dw3 + dw4)
         self.theta_rad = a + dt / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
