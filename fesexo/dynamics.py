@@ -53,6 +53,11 @@ class PlantParams:
         """The plant where the end stops are not engaged (their torque is exactly zero there)."""
         return replace(self, stops=None)
 
+    @cached_property
+    def accelerate(self) -> Callable[[float, float, float, float], float]:
+        """θ̈(θ, θ̇, τ_exo, τ_fes) on floats: this plant's ``acceleration``, bound once."""
+        return float_acceleration(self)
+
 
 def arm_inertia_kgm2(arm_mass_kg: float, circumference_m: float, length_m: float) -> float:
     """Inertia of a solid cylinder (the forearm) about the elbow: m (r²/4 + L²/3), r = C / 2π."""
@@ -133,15 +138,16 @@ def rk4_step(
     numbers in a third of the time (the simulator takes a step every millisecond)."""
     stops = p.stops
     lo, hi = (stops.theta_min_rad, stops.theta_max_rad) if stops is not None else (-math.inf, math.inf)
-    free = p.inside_stops if stops is not None else p
+    stopped = p.accelerate
+    free = p.inside_stops.accelerate if stops is not None else stopped
     h = 0.5 * dt_s
-    a1 = acceleration(theta, theta_dot, tau_exo, tau_fes, free if lo <= theta <= hi else p)
+    a1 = (free if lo <= theta <= hi else stopped)(theta, theta_dot, tau_exo, tau_fes)
     v2, theta2 = theta_dot + h * a1, theta + h * theta_dot
-    a2 = acceleration(theta2, v2, tau_exo, tau_fes, free if lo <= theta2 <= hi else p)
+    a2 = (free if lo <= theta2 <= hi else stopped)(theta2, v2, tau_exo, tau_fes)
     v3, theta3 = theta_dot + h * a2, theta + h * v2
-    a3 = acceleration(theta3, v3, tau_exo, tau_fes, free if lo <= theta3 <= hi else p)
+    a3 = (free if lo <= theta3 <= hi else stopped)(theta3, v3, tau_exo, tau_fes)
     v4, theta4 = theta_dot + dt_s * a3, theta + dt_s * v3
-    a4 = acceleration(theta4, v4, tau_exo, tau_fes, free if lo <= theta4 <= hi else p)
+    a4 = (free if lo <= theta4 <= hi else stopped)(theta4, v4, tau_exo, tau_fes)
     theta_next = theta + dt_s / 6.0 * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4)
     theta_dot_next = theta_dot + dt_s / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
     return theta_next, theta_dot_next

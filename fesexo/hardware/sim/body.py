@@ -26,7 +26,6 @@ from fesexo.dynamics import (
     JointStops,
     MuscleDynamics,
     PlantParams,
-    float_acceleration,
     gravity_torque,
     rk4_step,
     stop_torque,
@@ -184,10 +183,7 @@ class Body:
         self._arm = PlantParams(
             subject.arm_inertia_kgm2, subject.gravity_gain_nm, subject.theta_rest_rad, 0.0, 0.0
         )
-        self._link_acceleration, self._arm_acceleration = (
-            float_acceleration(self._link),
-            float_acceleration(self._arm),
-        )
+        self._link_acceleration, self._arm_acceleration = self._link.accelerate, self._arm.accelerate
         self._k_nm_per_rad = subject.interface.stiffness_nm_per_rad
         self._c_nms = subject.interface_damping_nms
         self.torque_limit_nm = torque_limit_nm
