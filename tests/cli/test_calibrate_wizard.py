@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 from fesexo.cli import app
 from fesexo.protocol import load_protocol
+from tests.quick import QUICK
 
 pytestmark = pytest.mark.slow
 
@@ -61,8 +62,12 @@ def test_interactive_wizard_with_scripted_and_bad_answers(tmp_path: Path) -> Non
         )
         + "\n"
     )
+    # the short calibration: the wizard's questions are the same, its measurements shorter
+    quick = load_protocol().derive(QUICK).save(tmp_path / "quick.toml")
     result = CliRunner().invoke(
-        app, ["calibrate", "--subject", "S21", "--sessions", str(tmp_path)], input=answers
+        app,
+        ["calibrate", "--subject", "S21", "--sessions", str(tmp_path), "--protocol", str(quick)],
+        input=answers,
     )
     out = result.output
     assert result.exit_code == 0, out[-3000:]
