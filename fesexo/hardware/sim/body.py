@@ -183,6 +183,13 @@ class Body:
         self._arm = PlantParams(
             subject.arm_inertia_kgm2, subject.gravity_gain_nm, subject.theta_rest_rad, 0.0, 0.0
         )
+        # the link's stages inside its end stops leave their torque out, which is exactly zero there
+        self._link_in_stops = (
+            self._link.inside_stops.accelerate if stops is not None else self._link.accelerate
+        )
+        self._link_stops = (
+            (stops.theta_min_rad, stops.theta_max_rad) if stops is not None else (-math.inf, math.inf)
+        )
         self._link_acceleration, self._arm_acceleration = self._link.accelerate, self._arm.accelerate
         self._k_nm_per_rad = subject.interface.stiffness_nm_per_rad
         self._c_nms = subject.interface_damping_nms
@@ -348,22 +355,35 @@ class Body:
         """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held); a link
         held by static friction stays put while the forearm moves on the cuff."""
         k, c, link, dt = self._k_nm_per_rad, self._c_nms, self._link, self.dt_s
-        link_acc, arm_acc = self._link_acceleration, self._arm_acceleration
+        stopped, free, arm_acc = self._link_acceleration, self._link_in_stops, self._arm_acceleration
+        lo, hi = self._link_stops
         q, w, a, v = self.link_theta_rad, self.link_theta_dot_rad_s, self.theta_rad, self.theta_dot_rad_s
         held = self.stuck and self._transmission is not None
         # the four stages' rates; the cuff passes k (q − a) + c (w − v) from the link to the forearm
         h = 0.5 * dt
         cuff = k * (q - a) + c * (w - v)
-        dw1, dv1 = 0.0 if held else link_acc(q, w, tau_motor_nm, -cuff), arm_acc(a, v, cuff, tau_arm_nm)
+        dw1, dv1 = (
+            0.0 if held else (free if lo <= q <= hi else stopped)(q, w, tau_motor_nm, -cuff),
+            arm_acc(a, v, cuff, tau_arm_nm),
+        )
         q2, w2, a2, v2 = q + h * w, w + h * dw1, a + h * v, v + h * dv1
         cuff = k * (q2 - a2) + c * (w2 - v2)
-        dw2, dv2 = 0.0 if held else link_acc(q2, w2, tau_motor_nm, -cuff), arm_acc(a2, v2, cuff, tau_arm_nm)
+        dw2, dv2 = (
+            0.0 if held else (free if lo <= q2 <= hi else stopped)(q2, w2, tau_motor_nm, -cuff),
+            arm_acc(a2, v2, cuff, tau_arm_nm),
+        )
         q3, w3, a3, v3 = q + h * w2, w + h * dw2, a + h * v2, v + h * dv2
         cuff = k * (q3 - a3) + c * (w3 - v3)
-        dw3, dv3 = 0.0 if held else link_acc(q3, w3, tau_motor_nm, -cuff), arm_acc(a3, v3, cuff, tau_arm_nm)
+        dw3, dv3 = (
+            0.0 if held else (free if lo <= q3 <= hi else stopped)(q3, w3, tau_motor_nm, -cuff),
+            arm_acc(a3, v3, cuff, tau_arm_nm),
+        )
         q4, w4, a4, v4 = q + dt * w3, w + dt * dw3, a + dt * v3, v + dt * dv3
         cuff = k * (q4 - a4) + c * (w4 - v4)
-        dw4, dv4 = 0.0 if held else link_acc(q4, w4, tau_motor_nm, -cuff), arm_acc(a4, v4, cuff, tau_arm_nm)
+        dw4, dv4 = (
+            0.0 if held else (free if lo <= q4 <= hi else stopped)(q4, w4, tau_motor_nm, -cuff),
+            arm_acc(a4, v4, cuff, tau_arm_nm),
+        )
         new_q = q + dt / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)
         new_w = w + dt / 6.0 * (dw1 + 2.0 * dw2 + 2.0 * dw3 + dw4)
         self.theta_rad = a + dt / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
