@@ -1,7 +1,8 @@
 """Lockstep throughput: simulated seconds per wall-clock second for a full trial of each condition.
 
 The simulated rig in lockstep, through the real drivers, codecs and supervisor, exactly as
-`fesexo run` (target: ≥ 20× real time for pd and pd-fes, ≥ 5× for mpc and mpc-fes).
+`fesexo run` (targets: issue #19's ≥ 25× real time for pd and ≥ 12× for mpc-fes; ≥ 20× for pd-fes
+and ≥ 5× for mpc, as before).
 Each condition runs REPEATS times; the table gives the median and the worst repeat (the host
 runs a trial 20 % faster or slower from one minute to the next).
 
@@ -20,7 +21,7 @@ from bench.common import run_one_trial, save, table
 from fesexo.protocol import load_protocol
 
 REPEATS = 5
-TARGETS = {"pd": 20.0, "pd-fes": 20.0, "mpc": 5.0, "mpc-fes": 5.0}
+TARGETS = {"pd": 25.0, "pd-fes": 20.0, "mpc": 5.0, "mpc-fes": 12.0}
 
 
 def main() -> dict[str, object]:

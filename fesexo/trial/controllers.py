@@ -152,6 +152,7 @@ DELAY_AWARE_PARAMS = (
     "error_threshold_deg",
     "estimate_gain",
     "gain_forgetting_s",
+    "fes_margin",
 )
 
 
@@ -190,6 +191,9 @@ class DelayAwareMPCController(_Planned):
             else None
         )
         self._gains = (1.0, 1.0)
+        # the plan counts on this much more FES torque than expected, so the muscles deliver a little
+        # less than the task needs and the exo tops up, rather than fighting a surplus
+        self._plan_scale = 1.0 + float(params.get("fes_margin", 0.0))
         self._commanded = (0.0, 0.0)
         self._tau_exo, self._alpha = 0.0, (0.0, 0.0)
 
@@ -202,6 +206,9 @@ class DelayAwareMPCController(_Planned):
             if key == "estimate_gain":
                 if not isinstance(value, bool):
                     raise ValueError("estimate_gain must be true or false")
+            elif key == "fes_margin":
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+                    raise ValueError(f"fes_margin must be a fraction from 0 to 1 (given: {value!r})")
             elif isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{key} must be a number above 0 (given: {value!r})")
             elif key == "sample_time_ms" and not 1.0 <= value <= 100.0:
@@ -213,7 +220,7 @@ class DelayAwareMPCController(_Planned):
         return self._gains
 
     def request(self, sample: Sample, ahead: np.ndarray) -> np.ndarray:
-        ref, g = self.setup.reference, self._gains
+        ref, g = self.setup.reference, tuple(self._plan_scale * gain for gain in self._gains)
         every, now = self._every, ahead[:-1]
         bi, tri = self._models
         plan = PlanRequest(

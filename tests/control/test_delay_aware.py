@@ -124,6 +124,9 @@ def test_a_resting_muscle_keeps_its_gain() -> None:
         ({"sample_time_ms": 500.0}, "sample_time_ms must be 1 to 100"),
         ({"estimate_gain": "yes"}, "estimate_gain must be true or false"),
         ({"r_oppose": 3.0}, "takes no parameter 'r_oppose'"),
+        ({"fes_margin": 1.5}, "fes_margin must be a fraction from 0 to 1"),
+        ({"fes_margin": -0.1}, "fes_margin must be a fraction from 0 to 1"),
+        ({"fes_margin": True}, "fes_margin must be a fraction from 0 to 1"),
     ],
 )
 def test_the_delay_aware_controller_refuses_bad_params_naming_them(
