@@ -85,6 +85,14 @@ def lone_trial(session: Session, protocol: Protocol, condition: str, realtime: b
     connected as ``run_schedule`` connects (the subject's stimulation ceilings, the zero checked), the
     arm moved to rest and held, then the trial; ``protocol`` may differ from the session's in its
     controllers' settings."""
+    return lone_trial_and_truth(session, protocol, condition, realtime)[0]
+
+
+def lone_trial_and_truth(
+    session: Session, protocol: Protocol, condition: str, realtime: bool = False
+) -> tuple[TrialData, dict[str, np.ndarray] | None]:
+    """``lone_trial``, and the simulator's truth at each of its samples as a session keeps it
+    (TRUTH_DATASETS; None on a hardware rig)."""
     model = load_subject_model(session, protocol)
     trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
     ceilings = stimulation_ceilings(model.curves)
@@ -96,9 +104,11 @@ def lone_trial(session: Session, protocol: Protocol, condition: str, realtime: b
         rig.hold(0.5)
         if sim is not None:
             sim.body.start_trial()
+            sim.body.start_recording()
         data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
         sup.release()
-    return data
+        truth = _trial_truth(sim, data)
+    return data, truth
 
 
 def check_condition(protocol: Protocol, condition: str | None) -> None:

@@ -10,15 +10,10 @@ import numpy as np
 import pytest
 
 from fesexo.analysis.metrics import opposing_share
-from fesexo.calibration.procedures import ArmedRig
-from fesexo.hardware.connect import open_devices
-from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.protocol import Protocol
-from fesexo.safety import supervise
 from fesexo.session.store import Session
-from fesexo.trial.model import load_subject_model
-from fesexo.trial.runner import run_trial
-from fesexo.trial.trajectory import PHASE_TASK, load_trajectory
+from fesexo.trial.trajectory import PHASE_TASK
+from fesexo.workflow.trials import lone_trial_and_truth
 from tests.conftest import SUBJECTS
 
 pytestmark = pytest.mark.slow
@@ -29,25 +24,10 @@ CONDITION = "mpc-fes-da"
 def _opposing_and_tracking(protocol: Protocol, subject: str, path: Path) -> tuple[float, float, float]:
     """One trial of the delay-aware condition: the share of task samples in which the exo torque
     opposes the FES torque the virtual muscles delivered (the simulator's truth), τ_exo² and RMS °."""
-    model = load_subject_model(Session.open(path, subject), protocol)
-    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
-    with SimulatedRig(protocol, subject) as rig:
-        devices = open_devices(protocol, rig, zero=rig.exact_zero)
-        sup = supervise(protocol, devices)
-        sup.arm(protocol.stimulation.frequency_hz)
-        cal = ArmedRig(protocol, sup, paced=False)
-        cal.move(model.theta_rest_rad, 2.0)
-        cal.hold(0.5)
-        rig.body.start_trial()
-        rig.body.start_recording()
-        data = run_trial(protocol, sup, cal.loop, CONDITION, model, trajectory)
-        truth = rig.body.stop_recording()
-        sup.release()
-        devices.close()
-    # the recording's last step is the trial's last sample
-    at = truth["t"][-1] - (data.t[-1] - data.t)
-    fes = np.interp(at, truth["t"], truth["tau_biceps"] + truth["tau_triceps"])
+    data, truth = lone_trial_and_truth(Session.open(path, subject), protocol, CONDITION)
+    assert truth is not None
     task = data.phase == PHASE_TASK
+    fes = truth["tau_biceps"] + truth["tau_triceps"]
     return opposing_share(data.tau_exo[task], fes[task]), data.mean_sq_tau_exo, data.rms_error_deg
 
 
@@ -61,7 +41,7 @@ def test_a_fes_margin_keeps_the_exo_from_pushing_against_the_muscles(
         path = calibrated[subject][1]
         none.append(_opposing_and_tracking(without, subject, path))
         default.append(_opposing_and_tracking(protocol, subject, path))
-    # the exo opposes the muscles in far fewer samples (S11–S13 on 2026-12-18: 25 % → 11 %; the cohort
+    # the exo opposes the muscles in far fewer samples (S11–S13 on 2026-12-18: 26 % → 11 %; the cohort
     # 29 % → 10 %, docs/virtual-arm.md), and the arm still tracks as the delay-aware condition does
     # (0.13–0.23° here; the paper's mpc-fes about 0.5°)
     share = [float(np.mean([o[0] for o in trials])) for trials in (none, default)]
