@@ -22,6 +22,7 @@ from scipy.linalg import expm
 
 FRICTION_TANH_GAIN = 10.0  # s/rad: sharpness of the smooth Coulomb friction term
 
+FloatAcceleration = Callable[[float, float, float, float], float]  # θ̈(θ, θ̇, τ_exo, τ_fes) on floats
 MATH = SimpleNamespace(sin=math.sin, tanh=math.tanh, fmax=max, fmin=min)
 NUMPY = SimpleNamespace(sin=np.sin, tanh=np.tanh, fmax=np.maximum, fmin=np.minimum)
 CASADI = SimpleNamespace(sin=ca.sin, tanh=ca.tanh, fmax=ca.fmax, fmin=ca.fmin)
@@ -54,9 +55,22 @@ class PlantParams:
         return replace(self, stops=None)
 
     @cached_property
-    def accelerate(self) -> Callable[[float, float, float, float], float]:
+    def accelerate(self) -> FloatAcceleration:
         """θ̈(θ, θ̇, τ_exo, τ_fes) on floats: this plant's ``acceleration``, bound once."""
         return float_acceleration(self)
+
+    @cached_property
+    def stages(self) -> tuple[float, float, FloatAcceleration, FloatAcceleration]:
+        """(θ_min, θ_max, θ̈ inside them, θ̈ anywhere) for an integrator's stages: a stage within the end
+        stops may leave their torque out, which is exactly zero there (the same numbers, cheaper)."""
+        if self.stops is None:
+            return -math.inf, math.inf, self.accelerate, self.accelerate
+        return (
+            self.stops.theta_min_rad,
+            self.stops.theta_max_rad,
+            self.inside_stops.accelerate,
+            self.accelerate,
+        )
 
 
 def arm_inertia_kgm2(arm_mass_kg: float, circumference_m: float, length_m: float) -> float:
@@ -101,7 +115,7 @@ def acceleration(
     return torque / p.inertia_kgm2
 
 
-def float_acceleration(p: PlantParams) -> Callable[[float, float, float, float], float]:
+def float_acceleration(p: PlantParams) -> FloatAcceleration:
     """``acceleration(θ, θ̇, τ_exo, τ_fes, p)`` on floats, the plant's constants bound once: the same
     operations in the same order, so the same numbers, for the simulator's 1 kHz step (a test holds
     the two equal)."""
@@ -136,10 +150,7 @@ def rk4_step(
 
     A stage inside the end stops leaves out their torque, which is exactly zero there: the same
     numbers in a third of the time (the simulator takes a step every millisecond)."""
-    stops = p.stops
-    lo, hi = (stops.theta_min_rad, stops.theta_max_rad) if stops is not None else (-math.inf, math.inf)
-    stopped = p.accelerate
-    free = p.inside_stops.accelerate if stops is not None else stopped
+    lo, hi, free, stopped = p.stages
     h = 0.5 * dt_s
     a1 = (free if lo <= theta <= hi else stopped)(theta, theta_dot, tau_exo, tau_fes)
     v2, theta2 = theta_dot + h * a1, theta + h * theta_dot

@@ -183,14 +183,6 @@ class Body:
         self._arm = PlantParams(
             subject.arm_inertia_kgm2, subject.gravity_gain_nm, subject.theta_rest_rad, 0.0, 0.0
         )
-        # the link's stages inside its end stops leave their torque out, which is exactly zero there
-        self._link_in_stops = (
-            self._link.inside_stops.accelerate if stops is not None else self._link.accelerate
-        )
-        self._link_stops = (
-            (stops.theta_min_rad, stops.theta_max_rad) if stops is not None else (-math.inf, math.inf)
-        )
-        self._link_acceleration, self._arm_acceleration = self._link.accelerate, self._arm.accelerate
         self._k_nm_per_rad = subject.interface.stiffness_nm_per_rad
         self._c_nms = subject.interface_damping_nms
         self.torque_limit_nm = torque_limit_nm
@@ -355,8 +347,8 @@ class Body:
         """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held); a link
         held by static friction stays put while the forearm moves on the cuff."""
         k, c, link, dt = self._k_nm_per_rad, self._c_nms, self._link, self.dt_s
-        stopped, free, arm_acc = self._link_acceleration, self._link_in_stops, self._arm_acceleration
-        lo, hi = self._link_stops
+        lo, hi, free, stopped = link.stages
+        arm_acc = self._arm.accelerate
         q, w, a, v = self.link_theta_rad, self.link_theta_dot_rad_s, self.theta_rad, self.theta_dot_rad_s
         held = self.stuck and self._transmission is not None
         # the four stages' rates; the cuff passes k (q − a) + c (w − v) from the link to the forearm
