@@ -208,6 +208,19 @@ def activation_zoh(time_to_peak_s: float, dt_s: float) -> tuple[list[list[float]
     return e[:2, :2].tolist(), e[:2, 2].tolist()
 
 
+def force_velocity(shortening_rad_s: float, max_shortening_rad_s: float, curvature: float) -> float:
+    """A muscle's torque over its isometric torque at this shortening velocity (negative: lengthening):
+    Hill's hyperbola while shortening (curvature a/F0; Hill, Proc R Soc B 126:136, 1938), rising to
+    1.5 × isometric while lengthening (Katz, J Physiol 96:45, 1939). The simulator's truth and the
+    delay-aware controller's nominal model."""
+    v_max, k = max_shortening_rad_s, curvature
+    if shortening_rad_s >= 0.0:
+        v = min(shortening_rad_s, v_max)
+        return (1.0 - v / v_max) / (1.0 + v / (k * v_max))
+    w = -shortening_rad_s
+    return 1.0 + 0.5 * w / (w + k * v_max)
+
+
 @dataclass(frozen=True)
 class MuscleDynamics:
     """A muscle's calibrated response to stimulation: transport delay and twitch time-to-peak (s)."""

@@ -17,6 +17,7 @@ from fesexo.dynamics import (
     acceleration,
     casadi_dynamics,
     float_acceleration,
+    force_velocity,
     gravity_torque,
     linearize,
     rk4_step,
@@ -199,3 +200,22 @@ def test_the_simulators_float_acceleration_is_the_plant_expression_bit_for_bit(
     assert float_acceleration(p)(theta, theta_dot, tau_exo, tau_fes) == acceleration(
         theta, theta_dot, tau_exo, tau_fes, p
     )
+
+
+@given(st.floats(0.0, 30.0), st.floats(5.0, 20.0), st.floats(0.1, 0.5))
+def test_a_muscle_pulls_less_the_faster_it_shortens_and_more_while_lengthened(
+    speed_rad_s: float, max_shortening_rad_s: float, curvature: float
+) -> None:
+    """Hill's hyperbola while shortening (1 isometric, 0 at the maximum shortening velocity),
+    rising toward 1.5 x isometric while lengthening, continuous through zero."""
+    shortening = force_velocity(speed_rad_s, max_shortening_rad_s, curvature)
+    lengthening = force_velocity(-speed_rad_s, max_shortening_rad_s, curvature)
+    assert 0.0 <= shortening <= 1.0 <= lengthening < 1.5
+    faster = force_velocity(speed_rad_s + 0.5, max_shortening_rad_s, curvature)
+    assert (
+        faster <= shortening
+        and force_velocity(-speed_rad_s - 0.5, max_shortening_rad_s, curvature) >= lengthening
+    )
+    assert force_velocity(0.0, max_shortening_rad_s, curvature) == 1.0
+    assert force_velocity(max_shortening_rad_s, max_shortening_rad_s, curvature) == 0.0
+    assert force_velocity(-1e-9, max_shortening_rad_s, curvature) == pytest.approx(1.0, abs=1e-6)

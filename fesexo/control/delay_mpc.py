@@ -6,8 +6,9 @@ torque it did not plan for and fights it. Here the FES inputs are the muscles' c
 α_bi, α_tri ∈ [0, 1]; the prediction runs each through its calibrated delay (D_m samples, the first
 D_m of them the commands already in flight) and its ZOH-discretized H(s) = ω²/(s + ω)² from the
 activation it has now, and the torque that reaches the joint is ĝ_m R_m(θ_d,i) a_m,i with ĝ_m the
-online gain estimate (fesexo.control.fes_estimate). The exo torque is planned knowing when the FES
-torque will arrive.
+online gain estimate (fesexo.control.fes_estimate), times the controller's force-velocity factor
+where it has one. A torque the plant model is estimated to miss (``model_error_nm``) adds to the
+dynamics at each step. The exo torque is planned knowing when the FES torque will arrive.
 
 It stays one QP per MPC tick: the states are eliminated (condensed), the inputs are
 [τ_exo,0…N−1, α_bi,0…N−1−D_bi, α_tri,0…N−1−D_tri] (activations that would land past the horizon are
@@ -46,10 +47,11 @@ class PlanRequest:
     theta_dot_rad_s: float
     theta_d_rad: np.ndarray  # N + 1 samples ahead
     theta_dot_d_rad_s: np.ndarray
-    torque_per_activation_nm: tuple[np.ndarray, np.ndarray]  # ĝ_m R_m(θ_d) at the N samples ahead
+    torque_per_activation_nm: tuple[np.ndarray, np.ndarray]  # ĝ_m R_m(θ_d) (× v_m) at the N samples ahead
     activation_state: tuple[float, float, float, float]  # a_bi, ȧ_bi, a_tri, ȧ_tri now
     in_flight: tuple[np.ndarray, np.ndarray]  # commands that reach each muscle in its first D_m samples
     commanded: tuple[float, float]  # the activations commanded last (the rate cost's start)
+    model_error_nm: np.ndarray | None = None  # torque the plant model misses at the N samples ahead
 
 
 class DelayAwareMPC:
@@ -78,8 +80,8 @@ class DelayAwareMPC:
         self._warm: np.ndarray | None = None
         self.plan_fes_nm = self.plan_exo_nm = np.zeros(n)
         # packed request: θ, θ̇, e, r_exo, τ_exo_prev, θ_d (n+1), θ̇_d (n+1), G_bi (n), G_tri (n),
-        # activation state (4), in flight (D_bi + D_tri), commanded (2), warm (nz)
-        self._nw = 5 + 2 * (n + 1) + 2 * n + 4 + sum(self.delays) + 2 + self._nz
+        # model error (n), activation state (4), in flight (D_bi + D_tri), commanded (2), warm (nz)
+        self._nw = 5 + 2 * (n + 1) + 3 * n + 4 + sum(self.delays) + 2 + self._nz
         qp, predicted = self._qp()
         self._solver = solver_for(s, qp)
         w = ca.SX.sym("w", self._nw)
@@ -103,8 +105,8 @@ class DelayAwareMPC:
         tau = z[0:n]
         alpha = (z[n : n + self._nalpha[0]], z[n + self._nalpha[0] :])
         # parameters: x0 (2), e0, r_exo, τ_exo_prev, Ad (4), Bd (2), cd (2), θ_d (n+1), θ̇_d (n+1),
-        # G_bi (n), G_tri (n), activation state (4), in flight (D_bi + D_tri), commanded (2)
-        npar = 5 + 8 + 2 * (n + 1) + 2 * n + 4 + d_bi + d_tri + 2
+        # G_bi (n), G_tri (n), model error (n), activation state (4), in flight (D_bi + D_tri), commanded (2)
+        npar = 5 + 8 + 2 * (n + 1) + 3 * n + 4 + d_bi + d_tri + 2
         p = ca.SX.sym("p", npar)
         x, e, r_exo, tau_prev = p[0:2], p[2], p[3], p[4]
         ad, bd, cd = ca.reshape(p[5:9], 2, 2), p[9:11], p[11:13]
@@ -112,7 +114,8 @@ class DelayAwareMPC:
         th_d, thd_d = p[o : o + n + 1], p[o + n + 1 : o + 2 * n + 2]
         o += 2 * n + 2
         gains = (p[o : o + n], p[o + n : o + 2 * n])
-        o += 2 * n
+        model_error = p[o + 2 * n : o + 3 * n]
+        o += 3 * n
         act = [p[o : o + 2], p[o + 2 : o + 4]]
         o += 4
         flight = (p[o : o + d_bi], p[o + d_bi : o + d_bi + d_tri])
@@ -135,7 +138,7 @@ class DelayAwareMPC:
                 delivered += gains[m][k] * 0.5 * (act[m][0] + nxt[0])
                 act[m] = nxt
             predicted.append(delivered)
-            x = ca.mtimes(ad, x) + bd * (tau[k] + delivered) + cd
+            x = ca.mtimes(ad, x) + bd * (tau[k] + delivered + model_error[k]) + cd
             e = lam * e + ts * (x[0] - th_d[k + 1])
             err, derr = x[0] - th_d[k + 1], x[1] - thd_d[k + 1]
             du = tau[k] - (tau_prev if k == 0 else tau[k - 1])
@@ -177,6 +180,7 @@ class DelayAwareMPC:
                 r.theta_d_rad,
                 r.theta_dot_d_rad_s,
                 *r.torque_per_activation_nm,
+                np.zeros(r.theta_d_rad.size - 1) if r.model_error_nm is None else r.model_error_nm,
                 r.activation_state,
                 *r.in_flight,
                 r.commanded,

@@ -14,7 +14,7 @@ from fesexo.control.fes_estimate import EstimatorSettings, FesGainEstimator
 from fesexo.control.interface import Controller, Sample, TrialSetup
 from fesexo.control.mpc import LinearMPC, MPCResult
 from fesexo.control.pd import FesProportional, PDController
-from fesexo.dynamics import Activation
+from fesexo.dynamics import Activation, force_velocity
 from fesexo.errors import SafetyStop
 from fesexo.protocol import MPCSettings
 from fesexo.trial.solver import InlineSolver, LatencyModel, PlannerFactory, ProcessSolver, wait_ready
@@ -153,7 +153,11 @@ DELAY_AWARE_PARAMS = (
     "estimate_gain",
     "gain_forgetting_s",
     "fes_margin",
+    "max_shortening_rad_s",
+    "hill_curvature",
+    "model_error_forgetting_s",
 )
+HILL_CURVATURE = 0.25  # a/F0 of the nominal force-velocity relation (Hill 1938: 0.2-0.3 for most muscles)
 
 
 class DelayAwareMPCController(_Planned):
@@ -162,7 +166,10 @@ class DelayAwareMPCController(_Planned):
     online estimate of what FES delivers (fesexo.control.fes_estimate) scales the calibrated R(θ) in
     the plan and in the allocation. Weights default to [control.mpc]; ``params`` may set them
     (DELAY_AWARE_WEIGHTS), the error threshold of the cost shift, the estimator's memory
-    (``gain_forgetting_s``) or turn the estimate off (``estimate_gain = false``)."""
+    (``gain_forgetting_s``) or turn the estimate off (``estimate_gain = false``), the FES margin
+    (``fes_margin``), the muscles' nominal force-velocity relation (``max_shortening_rad_s``,
+    ``hill_curvature``) and the estimate of the torque the arm model misses
+    (``model_error_forgetting_s``); docs/controllers.md lists them."""
 
     def __init__(self, setup: TrialSetup) -> None:
         c, params = setup.control, setup.params
@@ -186,14 +193,30 @@ class DelayAwareMPCController(_Planned):
         self._delays = delay_steps(dynamics, settings)
         forgetting = float(params.get("gain_forgetting_s", EstimatorSettings.forgetting_time_s))
         self._estimator = (
-            FesGainEstimator(setup.plant, dt, EstimatorSettings(forgetting_time_s=forgetting))
+            FesGainEstimator(
+                setup.plant,
+                dt,
+                EstimatorSettings(
+                    forgetting_time_s=forgetting,
+                    model_error_time_s=float(params.get("model_error_forgetting_s", 0.0)),
+                ),
+            )
             if params.get("estimate_gain", True)
             else None
         )
         self._gains = (1.0, 1.0)
-        # the plan counts on this much more FES torque than expected, so the muscles deliver a little
-        # less than the task needs and the exo tops up, rather than fighting a surplus
+        # the plan counts on (1 + margin) x the FES torque expected, so the muscles deliver a little less
+        # than the task needs and the exo tops up, rather than fighting a surplus
         self._plan_scale = 1.0 + float(params.get("fes_margin", 0.0))
+        # a nominal force-velocity relation (docs/method.md §5.1): a shortening muscle gives less, a
+        # lengthening one more; per muscle, its shortening velocity is +θ̇ (biceps) or −θ̇ (triceps)
+        v_max = params.get("max_shortening_rad_s")
+        self._hill = (
+            None if v_max is None else (float(v_max), float(params.get("hill_curvature", HILL_CURVATURE)))
+        )
+        along = setup.reference.theta_dot_d_rad_s
+        self._fv_planned = (self._velocity_factors(along), self._velocity_factors(-along))
+        self._scale_now = (1.0, 1.0)  # what the allocation multiplies R(θ) by now: gain x velocity factor
         self._commanded = (0.0, 0.0)
         self._tau_exo, self._alpha = 0.0, (0.0, 0.0)
 
@@ -206,9 +229,11 @@ class DelayAwareMPCController(_Planned):
             if key == "estimate_gain":
                 if not isinstance(value, bool):
                     raise ValueError("estimate_gain must be true or false")
+            elif key == "hill_curvature" and "max_shortening_rad_s" not in params:
+                raise ValueError("hill_curvature needs max_shortening_rad_s (the force-velocity relation)")
             elif key == "fes_margin":
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
-                    raise ValueError(f"fes_margin must be a fraction from 0 to 1 (given: {value!r})")
+                    raise ValueError(f"{key} must be a fraction from 0 to 1 (given: {value!r})")
             elif isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{key} must be a number above 0 (given: {value!r})")
             elif key == "sample_time_ms" and not 1.0 <= value <= 100.0:
@@ -216,22 +241,44 @@ class DelayAwareMPCController(_Planned):
             elif key == "horizon_ms" and not 20.0 <= value <= 2000.0:
                 raise ValueError(f"horizon_ms must be 20 to 2000 (given: {value!r})")
 
+    def _velocity_factors(self, shortening_rad_s: np.ndarray) -> np.ndarray:
+        """The nominal force-velocity factor at each of these shortening velocities (1: none)."""
+        if self._hill is None:
+            return np.ones_like(shortening_rad_s)
+        v_max, k = self._hill
+        return np.array([force_velocity(float(v), v_max, k) for v in shortening_rad_s])
+
+    def _velocity_factor_now(self, theta_dot_rad_s: float) -> tuple[float, float]:
+        if self._hill is None:
+            return 1.0, 1.0
+        v_max, k = self._hill
+        return force_velocity(theta_dot_rad_s, v_max, k), force_velocity(-theta_dot_rad_s, v_max, k)
+
+    def _model_error(self, theta_rad: np.ndarray) -> np.ndarray | None:
+        """The torque the arm model is estimated to miss at these angles (None: not estimated)."""
+        est = self._estimator
+        return (
+            None if est is None or est.settings.model_error_time_s <= 0.0 else est.model_error_nm(theta_rad)
+        )
+
     def fes_gain(self) -> tuple[float, float]:
-        return self._gains
+        return self._scale_now
 
     def request(self, sample: Sample, ahead: np.ndarray) -> np.ndarray:
         ref, g = self.setup.reference, tuple(self._plan_scale * gain for gain in self._gains)
         every, now = self._every, ahead[:-1]
         bi, tri = self._models
+        fv = self._fv_planned
         plan = PlanRequest(
             sample.theta_rad,
             sample.theta_dot_rad_s,
             ref.theta_d_rad[ahead],
             ref.theta_dot_d_rad_s[ahead],
-            (g[0] * ref.r_biceps_nm[now], g[1] * ref.r_triceps_nm[now]),
+            (g[0] * fv[0][now] * ref.r_biceps_nm[now], g[1] * fv[1][now] * ref.r_triceps_nm[now]),
             (bi.activation, bi.rate_per_s, tri.activation, tri.rate_per_s),
             (np.array(bi.in_flight(every, self._delays[0])), np.array(tri.in_flight(every, self._delays[1]))),
             self._commanded,
+            self._model_error(ref.theta_d_rad[now]),
         )
         return DelayAwareMPC.pack(plan)
 
@@ -239,16 +286,17 @@ class DelayAwareMPCController(_Planned):
         self._commanded = (sample.alpha_biceps, sample.alpha_triceps)
         a_bi = self._models[0].step(sample.alpha_biceps)
         a_tri = self._models[1].step(sample.alpha_triceps)
+        fv = self._velocity_factor_now(sample.theta_dot_rad_s)
         est = self._estimator
         if est is not None:
             est.update(sample.theta_rad, sample.theta_dot_rad_s, sample.tau_exo_nm,
-                       sample.r_biceps_nm * a_bi, sample.r_triceps_nm * a_tri)  # fmt: skip
+                       sample.r_biceps_nm * fv[0] * a_bi, sample.r_triceps_nm * fv[1] * a_tri)  # fmt: skip
             self._gains = (est.gains[0], est.gains[1])
             self.setup.log.fes_estimate(sample.k, est.delivered_nm, est.gains[0], est.gains[1])
         result = self.plan(sample)
         if result is not None:
             self._tau_exo = result.tau_exo_nm
             self._alpha = result.alpha if result.alpha is not None else (0.0, 0.0)
-        g = self._gains
+        g = self._scale_now = (self._gains[0] * fv[0], self._gains[1] * fv[1])
         demand = g[0] * sample.r_biceps_nm * self._alpha[0] + g[1] * sample.r_triceps_nm * self._alpha[1]
         return self._tau_exo, demand

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from fesexo.control.delay_mpc import DelayAwareMPC, PlanRequest
-from fesexo.control.fes_estimate import FesGainEstimator
-from fesexo.dynamics import Activation, MuscleDynamics, PlantParams, activation_zoh, rk4_step
+from fesexo.control.fes_estimate import EstimatorSettings, FesGainEstimator
+from fesexo.dynamics import (
+    NUMPY,
+    Activation,
+    MuscleDynamics,
+    PlantParams,
+    activation_zoh,
+    gravity_torque,
+    rk4_step,
+)
 from fesexo.protocol import Protocol
 
 PLANT = PlantParams(0.1, 2.5, -0.7, 0.18, 0.039)
@@ -60,6 +70,20 @@ def test_the_exo_plan_makes_room_for_fes_that_is_on_its_way(mpc: DelayAwareMPC, 
     assert helped.plan_fes_nm[:d].mean() == pytest.approx(2.5 * np.sin(0.7), rel=0.05)
 
 
+def test_the_plan_counts_on_the_torque_its_model_misses(protocol: Protocol) -> None:
+    """Held against gravity, the plant model estimated 0.5 N·m short of what really holds the arm:
+    the plan asks the exo and the muscles for that much less."""
+    theta = 0.0
+    plans = []
+    for missed in (0.0, 0.5):
+        mpc = DelayAwareMPC(PLANT, protocol.control.mpc, MUSCLES)
+        request = replace(_request(mpc, theta, theta), model_error_nm=np.full(mpc.settings.horizon, missed))
+        for _ in range(20):
+            mpc.solve(request)
+        plans.append(mpc.plan_exo_nm + mpc.plan_fes_nm)
+    assert plans[0][0] - plans[1][0] == pytest.approx(0.5, abs=0.02)  # what it applies now
+
+
 def test_the_plan_keeps_within_its_bounds(mpc: DelayAwareMPC) -> None:
     """A reference far above the joint: the exo at its bound, the activations within [0, 1]."""
     for _ in range(5):
@@ -70,10 +94,18 @@ def test_the_plan_keeps_within_its_bounds(mpc: DelayAwareMPC) -> None:
     assert result.alpha[0] > 0.5 and result.alpha[1] == pytest.approx(0.0, abs=1e-6)
 
 
-def _estimated(gain_bi: float, gain_tri: float, seconds: float = 6.0, noise: float = 0.0) -> FesGainEstimator:
-    """Simulate the model's own arm moved by exo PD plus FES of known gains, and estimate them."""
+def _estimated(
+    gain_bi: float,
+    gain_tri: float,
+    seconds: float = 6.0,
+    noise: float = 0.0,
+    arm: PlantParams = PLANT,
+    settings: EstimatorSettings | None = None,
+) -> FesGainEstimator:
+    """Simulate an arm (by default the model's own) moved by exo PD plus FES of known gains, and
+    estimate them with the model PLANT."""
     dt = 1e-3
-    est = FesGainEstimator(PLANT, dt)
+    est = FesGainEstimator(PLANT, dt, settings)
     true_bi, true_tri = Activation(MUSCLES[0], dt), Activation(MUSCLES[1], dt)
     model_bi, model_tri = Activation(MUSCLES[0], dt), Activation(MUSCLES[1], dt)
     rng = np.random.default_rng(3)
@@ -88,7 +120,7 @@ def _estimated(gain_bi: float, gain_tri: float, seconds: float = 6.0, noise: flo
         tau_exo = 30.0 * (target - theta) - 1.0 * theta_dot
         est.update(theta, theta_dot + noise * rng.standard_normal(), tau_exo + noise * rng.standard_normal(),
                    r_bi * model_bi.step(alpha_bi), r_tri * model_tri.step(alpha_tri))  # fmt: skip
-        theta, theta_dot = rk4_step(theta, theta_dot, tau_exo, tau_fes, PLANT, dt)
+        theta, theta_dot = rk4_step(theta, theta_dot, tau_exo, tau_fes, arm, dt)
     return est
 
 
@@ -97,6 +129,31 @@ def test_the_fes_gain_estimate_finds_the_true_gain_of_each_muscle(gain_bi: float
     est = _estimated(gain_bi, gain_tri, noise=0.01)
     assert est.gains[0] == pytest.approx(gain_bi, rel=0.05)
     assert est.gains[1] == pytest.approx(gain_tri, rel=0.05)
+
+
+# an arm whose gravity model is off as the realistic body's calibration is (M 15 %, θ_rest 3°)
+ARM_OFF_MODEL = replace(
+    PLANT, gravity_gain_nm=1.15 * PLANT.gravity_gain_nm, theta_rest_rad=PLANT.theta_rest_rad + 0.05
+)
+
+
+def test_the_plant_models_error_is_estimated_apart_from_the_fes_gains() -> None:
+    """The gravity model is off: the estimator finds the torque it misses (a sin θ + b cos θ, the
+    hidden truth's M and θ_rest against the model's) and the muscles' gains unbiased by it."""
+    settings = EstimatorSettings(model_error_time_s=5.0)
+    est = _estimated(0.6, 1.3, seconds=40.0, noise=0.01, arm=ARM_OFF_MODEL, settings=settings)
+    theta = np.linspace(-1.2, 0.4, 50)
+    missed = gravity_torque(theta, ARM_OFF_MODEL, NUMPY) - gravity_torque(theta, PLANT, NUMPY)
+    assert np.max(np.abs(est.model_error_nm(theta) - missed)) < 0.15 * np.max(np.abs(missed))
+    assert est.gains[0] == pytest.approx(0.6, rel=0.05)
+    assert est.gains[1] == pytest.approx(1.3, rel=0.05)
+
+
+def test_without_the_model_error_estimate_a_wrong_gravity_model_biases_the_gains() -> None:
+    """The same arm, the model's error not estimated: it lands in the gains."""
+    est = _estimated(0.6, 1.3, seconds=20.0, noise=0.01, arm=ARM_OFF_MODEL)
+    assert max(abs(est.gains[0] / 0.6 - 1.0), abs(est.gains[1] / 1.3 - 1.0)) > 0.10
+    assert est.model_error == [0.0, 0.0]
 
 
 def test_the_fes_gain_estimate_keeps_within_its_bounds() -> None:
@@ -127,6 +184,9 @@ def test_a_resting_muscle_keeps_its_gain() -> None:
         ({"fes_margin": 1.5}, "fes_margin must be a fraction from 0 to 1"),
         ({"fes_margin": -0.1}, "fes_margin must be a fraction from 0 to 1"),
         ({"fes_margin": True}, "fes_margin must be a fraction from 0 to 1"),
+        ({"hill_curvature": 0.25}, "hill_curvature needs max_shortening_rad_s"),
+        ({"max_shortening_rad_s": -12.5}, "max_shortening_rad_s must be a number above 0"),
+        ({"model_error_forgetting_s": 0.0}, "model_error_forgetting_s must be a number above 0"),
     ],
 )
 def test_the_delay_aware_controller_refuses_bad_params_naming_them(

@@ -28,7 +28,13 @@ WORKING_NM = 0.3  # a muscle "works" at a sample where its predicted torque (gai
 
 @pytest.mark.slow
 def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials(protocol: Protocol) -> None:
-    p = protocol.derive({"rig.body.effects": [], "trajectory.lead_in_s": 2.0, "trajectory.duration_s": 6.0})
+    # the controllers' own body has no force-velocity relation, so neither has the exact model's plan
+    params = dict(protocol.conditions["mpc-fes-da"].params)
+    params.pop("max_shortening_rad_s", None)
+    p = protocol.derive({
+        "rig.body.effects": [], "trajectory.lead_in_s": 2.0, "trajectory.duration_s": 6.0,
+        "conditions.mpc-fes-da.params": params,
+    })  # fmt: skip
     subject = "F38"  # a subject who tires fast (the cohort draw with the shortest fatigue times)
     errors: dict[str, list[float]] = {"biceps": [], "triceps": []}
     truth_lowest = {"biceps": 1.0, "triceps": 1.0}  # each muscle's torque scale (fatigue × drift)

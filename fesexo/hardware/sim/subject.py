@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import brentq
 
-from fesexo.dynamics import PlantParams, arm_inertia_kgm2
+from fesexo.dynamics import PlantParams, arm_inertia_kgm2, force_velocity
 
 MUSCLE_SIGN = {"biceps": 1.0, "triceps": -1.0}  # biceps flexes (+), triceps extends (−)
 GRAVITY_MPS2 = 9.81
@@ -208,12 +208,7 @@ class FesVariabilityTruth:
 
     def force_velocity(self, shortening_rad_s: float) -> float:
         """Torque over isometric at this shortening velocity (negative: lengthening)."""
-        v_max, k = self.max_shortening_rad_s, self.hill_curvature
-        if shortening_rad_s >= 0.0:
-            v = min(shortening_rad_s, v_max)
-            return (1.0 - v / v_max) / (1.0 + v / (k * v_max))
-        w = -shortening_rad_s
-        return 1.0 + 0.5 * w / (w + k * v_max)
+        return force_velocity(shortening_rad_s, self.max_shortening_rad_s, self.hill_curvature)
 
 
 @dataclass(frozen=True)
