@@ -67,6 +67,9 @@ class TrialSetup:
     seed: int = 0  # this trial's own seed (from the subject and the schedule slot), for any draws
     # each muscle's calibrated response to stimulation (transport delay, twitch time-to-peak)
     muscles: Mapping[str, MuscleDynamics] = field(default_factory=dict)
+    # each muscle's FES gain (biceps, triceps) the session's last complete trial of this condition
+    # ended with, for a controller that estimates it (None: the first such trial, or none recorded)
+    carried_fes_gain: tuple[float, float] | None = None
 
     @property
     def params(self) -> Mapping[str, Any]:

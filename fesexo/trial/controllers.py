@@ -151,6 +151,7 @@ DELAY_AWARE_PARAMS = (
     "sample_time_ms",
     "error_threshold_deg",
     "estimate_gain",
+    "carry_gain",
     "gain_forgetting_s",
     "fes_margin",
     "max_shortening_rad_s",
@@ -204,7 +205,13 @@ class DelayAwareMPCController(_Planned):
             if params.get("estimate_gain", True)
             else None
         )
-        self._gains = (1.0, 1.0)
+        carried = setup.carried_fes_gain if params.get("carry_gain", True) else None
+        if self._estimator is not None and carried is not None:  # start where the last trial left off
+            s = self._estimator.settings
+            self._estimator.gains = [min(max(g, s.gain_min), s.gain_max) for g in carried]
+        self._gains = (
+            (1.0, 1.0) if self._estimator is None else (self._estimator.gains[0], self._estimator.gains[1])
+        )
         # the plan counts on (1 + margin) x the FES torque expected, so the muscles deliver a little less
         # than the task needs and the exo tops up, rather than fighting a surplus
         self._plan_scale = 1.0 + float(params.get("fes_margin", 0.0))
@@ -226,9 +233,9 @@ class DelayAwareMPCController(_Planned):
         if unknown:
             raise ValueError(f"takes no parameter {unknown[0]!r} (known: {', '.join(DELAY_AWARE_PARAMS)})")
         for key, value in params.items():
-            if key == "estimate_gain":
+            if key in ("estimate_gain", "carry_gain"):
                 if not isinstance(value, bool):
-                    raise ValueError("estimate_gain must be true or false")
+                    raise ValueError(f"{key} must be true or false")
             elif key == "hill_curvature" and "max_shortening_rad_s" not in params:
                 raise ValueError("hill_curvature needs max_shortening_rad_s (the force-velocity relation)")
             elif key == "fes_margin":

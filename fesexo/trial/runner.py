@@ -182,10 +182,12 @@ def run_trial(
     trajectory: Trajectory,
     on_sample: Callable[[int, TrialData, Recording], None] | None = None,
     seed: int = 0,
+    carried_fes_gain: tuple[float, float] | None = None,
 ) -> TrialData:
     """Run one trial of a declared condition (``seed``: the trial's own, for its controller's
-    draws); on a safety stop the partial data are marked aborted and the stop re-raised with the
-    data attached as ``exc.trial``."""
+    draws; ``carried_fes_gain``: what the session's last trial of it estimated, see TrialSetup); on
+    a safety stop the partial data are marked aborted and the stop re-raised with the data attached
+    as ``exc.trial``."""
     declared = protocol.conditions.get(condition)
     if declared is None:
         raise ConfigError(
@@ -216,7 +218,16 @@ def run_trial(
     )
     muscles = {m: MuscleDynamics(curve.delay_s, curve.time_to_peak_s) for m, curve in model.curves.items()}
     setup = TrialSetup(
-        declared, c, model.plant, reference, s.exo_torque_max_nm, loop.paced, _Log(data), seed, muscles
+        declared,
+        c,
+        model.plant,
+        reference,
+        s.exo_torque_max_nm,
+        loop.paced,
+        _Log(data),
+        seed,
+        muscles,
+        carried_fes_gain,
     )
     controller = controller_class(declared)(setup)
     alloc = FesAllocator(c.allocation.c1, c.allocation.c2, c.allocation.c3, c.allocation.max_iterations)

@@ -111,6 +111,24 @@ def lone_trial_and_truth(
     return data, truth
 
 
+def _carry(carried: dict[str, tuple[float, float]], condition: str, bi: np.ndarray, tri: np.ndarray) -> None:
+    if bi.size and tri.size and np.isfinite(bi[-1]) and np.isfinite(tri[-1]):
+        carried[condition] = (float(bi[-1]), float(tri[-1]))
+
+
+def last_fes_gains(session: Session) -> dict[str, tuple[float, float]]:
+    """Per condition, each muscle's FES gain its last complete trial in the session ended with
+    (conditions whose controller estimates none, or files that predate it, have none)."""
+    carried: dict[str, tuple[float, float]] = {}
+    infos = {t.number: t for t in session.trials()}
+    arrays = session.trial_arrays(("fes_gain_biceps", "fes_gain_triceps"))
+    for number in sorted(arrays):
+        if infos[number].status == "complete":
+            a = arrays[number]
+            _carry(carried, infos[number].condition, a["fes_gain_biceps"], a["fes_gain_triceps"])
+    return carried
+
+
 def check_condition(protocol: Protocol, condition: str | None) -> None:
     """Refuse a condition the protocol's schedule does not run, naming the closest one."""
     scheduled = protocol.schedule.conditions
@@ -217,6 +235,7 @@ def _run_schedule(
             check_session_zero(session, protocol, devices, sup, sim, operator)  # refuses a lost zero
             sup.arm(protocol.stimulation.frequency_hz)
             rig = ArmedRig(protocol, sup, paced=sim is None or realtime)
+            carried = last_fes_gains(session)
             for slot in todo:
                 if slot != todo[0] and sched.inter_trial_rest_s > 0 and sim is not None:
                     sim.rest(sched.inter_trial_rest_s)  # the short rest between trials
@@ -234,7 +253,9 @@ def _run_schedule(
                 try:
                     with operator.trial_view(header) as view:
                         seed = trial_seed(subject, slot, protocol.rig.cohort_seed)
-                        data = run_trial(protocol, sup, rig.loop, cond, model, trajectory, view, seed)
+                        data = run_trial(
+                            protocol, sup, rig.loop, cond, model, trajectory, view, seed, carried.get(cond)
+                        )
                 except BaseException as exc:
                     partial = getattr(exc, "trial", None)
                     if partial is not None:
@@ -249,6 +270,7 @@ def _run_schedule(
                     write_trial(session, attempts, slot, data, pending_events(), truth, traced)
                 status[slot] = "complete"
                 result.trials.append(data)
+                _carry(carried, cond, data.fes_gain_biceps, data.fes_gain_triceps)
                 operator.say(
                     f"{header}: RMS error {data.rms_error_deg:.2f}°, "
                     f"mean τ_exo² {data.mean_sq_tau_exo:.3f} N²·m², "

@@ -185,6 +185,7 @@ def test_a_resting_muscle_keeps_its_gain() -> None:
         ({"fes_margin": -0.1}, "fes_margin must be a fraction from 0 to 1"),
         ({"fes_margin": True}, "fes_margin must be a fraction from 0 to 1"),
         ({"hill_curvature": 0.25}, "hill_curvature needs max_shortening_rad_s"),
+        ({"carry_gain": 1}, "carry_gain must be true or false"),
         ({"max_shortening_rad_s": -12.5}, "max_shortening_rad_s must be a number above 0"),
         ({"model_error_forgetting_s": 0.0}, "model_error_forgetting_s must be a number above 0"),
     ],

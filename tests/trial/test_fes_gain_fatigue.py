@@ -46,11 +46,18 @@ def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials
         trajectory = load_trajectory(p.trajectory, p.safety, rest_angle_rad=model.theta_rest_rad)
         sup.arm(p.stimulation.frequency_hz)
         rig = ArmedRig(p, sup, paced=False)
+        carried: tuple[float, float] | None = None  # each trial starts where the last one left off
         for trial in range(TRIALS):
             rig.move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
             sim.body.start_trial()
             sim.body.start_recording()
-            data = run_trial(p, sup, rig.loop, "mpc-fes-da", model, trajectory, seed=trial)
+            data = run_trial(
+                p, sup, rig.loop, "mpc-fes-da", model, trajectory, seed=trial, carried_fes_gain=carried
+            )
+            carried = (
+                float(data.fes_gain_biceps[-1]),
+                float(data.fes_gain_triceps[-1]),
+            )  # as `fesexo run` does
             truth = sim.body.stop_recording()
             at = truth["t"][-1] - (data.t[-1] - data.t)
             task = data.phase == PHASE_TASK
