@@ -7,16 +7,22 @@ torque scale (fatigue × the trial's drift), which the simulator records.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
 import numpy as np
 
 from fesexo.calibration.procedures import ArmedRig
 from fesexo.calibration.recruitment import RecruitmentCurve
 from fesexo.calibration.torque_map import TorqueMap
 from fesexo.devices import STIMULATOR_MODELS
+from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.sim.subject import MuscleTruth, VirtualSubject
 from fesexo.protocol import Protocol
+from fesexo.safety import Supervisor
 from fesexo.trial.runner import SubjectModel, TrialData, run_trial
-from fesexo.trial.trajectory import load_trajectory
+from fesexo.trial.trajectory import Trajectory, load_trajectory
 from fesexo.workflow.rig import connected_rig
 
 MAP_ANGLES_RAD = np.radians(np.linspace(-65.0, 20.0, 8))
@@ -59,11 +65,26 @@ def exact_model(subject: VirtualSubject, protocol: Protocol, map_scale: float = 
     return SubjectModel(subject.plant().inside_stops, curves, maps, subject.theta_rest_rad)
 
 
-def exact_trial(
-    protocol: Protocol, condition: str, subject: str = "S71", map_scale: float = 1.0
-) -> TrialData:
-    """One trial of ``condition`` on a virtual subject with the model a perfect calibration would give
-    (``map_scale`` times the true torque map), the joint zeroed exactly; no session file."""
+@dataclass
+class ExactRig:
+    """An armed simulated rig, zeroed exactly, with the model a perfect calibration would give."""
+
+    sim: SimulatedRig
+    supervisor: Supervisor
+    rig: ArmedRig
+    model: SubjectModel
+    trajectory: Trajectory
+
+    @property
+    def start_rad(self) -> float:
+        """Where the trajectory starts."""
+        return float(self.trajectory.sample(1000.0)["theta_d"][0])
+
+
+@contextmanager
+def exact_rig(protocol: Protocol, subject: str, map_scale: float = 1.0) -> Iterator[ExactRig]:
+    """The simulated rig of ``subject`` armed for trials on its exact model (``map_scale`` times the
+    true torque map); released on the way out."""
     with connected_rig(protocol, subject) as (sim, devices, sup):
         assert sim is not None
         model = exact_model(sim.subject, protocol, map_scale=map_scale)
@@ -72,9 +93,16 @@ def exact_trial(
             protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad
         )
         sup.arm(protocol.stimulation.frequency_hz)
-        rig = ArmedRig(protocol, sup, paced=False)
-        rig.move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
-        sim.body.start_trial()
-        data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
+        yield ExactRig(sim, sup, ArmedRig(protocol, sup, paced=False), model, trajectory)
         sup.release()
-    return data
+
+
+def exact_trial(
+    protocol: Protocol, condition: str, subject: str = "S71", map_scale: float = 1.0
+) -> TrialData:
+    """One trial of ``condition`` on a virtual subject with the model a perfect calibration would give
+    (``map_scale`` times the true torque map), the joint zeroed exactly; no session file."""
+    with exact_rig(protocol, subject, map_scale) as r:
+        r.rig.move(r.start_rad, 1.0)
+        r.sim.body.start_trial()
+        return run_trial(protocol, r.supervisor, r.rig.loop, condition, r.model, r.trajectory)

@@ -10,15 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fesexo.calibration.procedures import ArmedRig
 from fesexo.protocol import Protocol, load_protocol
 from fesexo.session.store import Session
 from fesexo.trial.runner import TrialData, run_trial
-from fesexo.trial.trajectory import load_trajectory
-from fesexo.workflow.rig import connected_rig
 from fesexo.workflow.trials import last_fes_gains, write_trial
 from tests.analysis.synthetic import synthetic_trial
-from tests.exact_model import exact_model
+from tests.exact_model import exact_rig
 
 
 def _with_gains(condition: str, bi: float, tri: float, status: str = "complete") -> TrialData:
@@ -49,18 +46,12 @@ def test_a_trial_starts_from_the_gain_it_is_carried(protocol: Protocol) -> None:
     """Two short trials on the controllers' own body: the second starts from the first one's last
     estimate (and without it, from 1)."""
     p = protocol.derive({"rig.body.effects": [], "trajectory.lead_in_s": 1.0, "trajectory.duration_s": 6.0})
-    with connected_rig(p, "C07") as (sim, devices, sup):
-        assert sim is not None
-        model = exact_model(sim.subject, p)
-        devices.exo.zero = sim.exact_zero
-        trajectory = load_trajectory(p.trajectory, p.safety, rest_angle_rad=model.theta_rest_rad)
-        sup.arm(p.stimulation.frequency_hz)
-        rig = ArmedRig(p, sup, paced=False)
-        start = float(trajectory.sample(1000.0)["theta_d"][0])
-        rig.move(start, 1.0)
-        first = run_trial(p, sup, rig.loop, "mpc-fes-da", model, trajectory, carried_fes_gain=(0.6, 1.4))
-        rig.move(start, 1.0)
-        fresh = run_trial(p, sup, rig.loop, "mpc-fes-da", model, trajectory)
-        sup.release()
+    with exact_rig(p, "C07") as r:
+        r.rig.move(r.start_rad, 1.0)
+        first = run_trial(
+            p, r.supervisor, r.rig.loop, "mpc-fes-da", r.model, r.trajectory, carried_fes_gain=(0.6, 1.4)
+        )
+        r.rig.move(r.start_rad, 1.0)
+        fresh = run_trial(p, r.supervisor, r.rig.loop, "mpc-fes-da", r.model, r.trajectory)
     assert (first.fes_gain_biceps[0], first.fes_gain_triceps[0]) == pytest.approx((0.6, 1.4), abs=0.02)
     assert (fresh.fes_gain_biceps[0], fresh.fes_gain_triceps[0]) == pytest.approx((1.0, 1.0), abs=0.02)

@@ -13,12 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fesexo.calibration.procedures import ArmedRig
 from fesexo.protocol import Protocol
 from fesexo.trial.runner import run_trial
-from fesexo.trial.trajectory import PHASE_TASK, load_trajectory
-from fesexo.workflow.rig import connected_rig
-from tests.exact_model import exact_model
+from fesexo.trial.trajectory import PHASE_TASK
+from tests.exact_model import exact_rig
 
 TRIALS = 60
 REST_S = 2.0  # between trials: too short to recover, so the session fatigues the muscles
@@ -39,13 +37,8 @@ def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials
     errors: dict[str, list[float]] = {"biceps": [], "triceps": []}
     truth_lowest = {"biceps": 1.0, "triceps": 1.0}  # each muscle's torque scale (fatigue × drift)
     delivered_errors: list[float] = []
-    with connected_rig(p, subject) as (sim, devices, sup):
-        assert sim is not None
-        model = exact_model(sim.subject, p)
-        devices.exo.zero = sim.exact_zero
-        trajectory = load_trajectory(p.trajectory, p.safety, rest_angle_rad=model.theta_rest_rad)
-        sup.arm(p.stimulation.frequency_hz)
-        rig = ArmedRig(p, sup, paced=False)
+    with exact_rig(p, subject) as r:
+        sim, sup, rig, model, trajectory = r.sim, r.supervisor, r.rig, r.model, r.trajectory
         carried: tuple[float, float] | None = None  # each trial starts where the last one left off
         for trial in range(TRIALS):
             rig.move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
@@ -78,7 +71,6 @@ def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials
                 truth_lowest[m] = min(truth_lowest[m], float(scale.min()))
             sup.stimulation_off()
             sim.rest(REST_S)
-        sup.release()
     print(
         {m: np.round(v, 3).tolist() for m, v in errors.items()},
         np.round(delivered_errors, 3).tolist(),
