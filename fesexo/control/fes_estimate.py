@@ -92,11 +92,13 @@ class FesGainEstimator:
         measured = j * (self._velocity.rate_per_s - self._model.step(model_acc))
         phi = (self._predicted[0].step(predicted_bi_nm), self._predicted[1].step(predicted_tri_nm))
         s, g, var = self.settings, self.gains, self._variance
-        psi = (self._sin.step(math.sin(theta_rad)), self._cos.step(math.cos(theta_rad)))
-        c = self.model_error
-        if self._error_forgetting > 0.0 and abs(phi[0]) + abs(phi[1]) < s.quiet_nm:
-            self._update_model_error(measured - g[0] * phi[0] - g[1] * phi[1], psi)
-        missed = c[0] * psi[0] + c[1] * psi[1]
+        missed = 0.0
+        if self._error_forgetting > 0.0:  # only then the model's error is estimated (see the module)
+            psi = (self._sin.step(math.sin(theta_rad)), self._cos.step(math.cos(theta_rad)))
+            if abs(phi[0]) + abs(phi[1]) < s.quiet_nm:
+                self._update_model_error(measured - g[0] * phi[0] - g[1] * phi[1], psi)
+            c = self.model_error
+            missed = c[0] * psi[0] + c[1] * psi[1]
         for m in (0, 1):
             x = phi[m]
             if abs(x) < s.excitation_nm:
