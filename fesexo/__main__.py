@@ -12,19 +12,19 @@ import os
 import signal
 from types import FrameType
 
-_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+from fesexo.signals import SIGNAL_EXIT_CODES
 
 
 def _stop_while_loading(signum: int, _frame: FrameType | None) -> None:
     name = signal.Signals(signum).name
     os.write(2, f"error: stopped by {name} while no command was running; nothing was done\n".encode())
-    os._exit(_EXIT_CODES.get(signal.Signals(signum), 1))
+    os._exit(SIGNAL_EXIT_CODES.get(signal.Signals(signum), 1))
 
 
 def main() -> None:
     """Console-script entry point."""
     # a signal the parent told us to ignore (nohup, a background job) stays ignored
-    handled = [sig for sig in _EXIT_CODES if signal.getsignal(sig) is not signal.SIG_IGN]
+    handled = [sig for sig in SIGNAL_EXIT_CODES if signal.getsignal(sig) is not signal.SIG_IGN]
     for sig in handled:
         signal.signal(sig, _stop_while_loading)
     from fesexo.cli import run_app

@@ -24,8 +24,8 @@ from fesexo.errors import DeviceError, JointZeroError, SafetyStop
 from fesexo.hardware.exo_can import JointState
 from fesexo.hardware.interfaces import Devices, JointDrive, Stimulator
 from fesexo.protocol import Protocol, Safety
+from fesexo.signals import SIGNAL_EXIT_CODES, lost_signal
 
-SIGNAL_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 STALE_VELOCITY_RAD_S = 0.05  # a reading that reports this much motion must change
 STALE_TORQUE_GAP_NM = 0.2  # ... as must one whose torque is this far from the command
 # While the loop only holds the arm beside other work: a period this late trips (half of the 100 ms
@@ -352,6 +352,8 @@ class Supervisor:
             self.pending_signal = signum
 
         previous = {sig: signal.signal(sig, handler) for sig in SIGNAL_EXIT_CODES}
+        if self.pending_signal is None:  # one received before, whose exception was lost
+            self.pending_signal = lost_signal()
         try:
             yield
         finally:

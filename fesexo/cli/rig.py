@@ -13,7 +13,6 @@ from rich.table import Table
 
 from fesexo.cli.operator import RichOperator
 from fesexo.cli.ui import (
-    SIGNALS_SEEN,
     CanChannelOpt,
     CanInterfaceOpt,
     CtrlC,
@@ -28,6 +27,7 @@ from fesexo.hardware.exo_can import bus_config
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.loop import REALTIME_PRIORITY, realtime_scheduling
 from fesexo.protocol import load_protocol
+from fesexo.signals import SIGNALS_RECEIVED, lost_signal
 from fesexo.workflow.rig import connected_rig
 from fesexo.workflow.zeroing import take_zero
 
@@ -211,8 +211,9 @@ def serve(
         console.print(f"the rig's threads run under {scheduling}; press Ctrl-C to stop")
         console.file.flush()  # tools reading this through a pipe need the port path now
         try:
-            while not SIGNALS_SEEN:  # a Ctrl-C whose exception a library swallowed still stops it
+            while lost_signal() is None:  # a Ctrl-C whose exception a library swallowed still stops it
                 time.sleep(0.2)
             raise_if_signalled()
         except (CtrlC, KeyboardInterrupt):
+            SIGNALS_RECEIVED.clear()  # acted on: how a served rig is stopped, not a failure
             console.print("stopped")

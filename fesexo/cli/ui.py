@@ -6,7 +6,8 @@ import functools
 import importlib
 import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, NoReturn, ParamSpec, TypeVar
 
@@ -18,6 +19,7 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from fesexo.errors import ConfigError, FesexoError
+from fesexo.signals import SIGNALS_RECEIVED, lost_signal
 
 console = Console()
 err_console = Console(stderr=True)
@@ -75,26 +77,52 @@ class CtrlC(BaseException):
     KeyboardInterrupt, which Typer turns into a silent exit code."""
 
 
-SIGNALS_SEEN: set[int] = set()  # every SIGINT/SIGTERM a command received, even one a library swallowed
-
-
 def _raise_terminated(signum: int, _frame: object) -> None:
-    SIGNALS_SEEN.add(signum)
+    SIGNALS_RECEIVED.add(signum)
     raise Terminated
 
 
 def _raise_ctrl_c(signum: int, _frame: object) -> None:
-    SIGNALS_SEEN.add(signum)
+    SIGNALS_RECEIVED.add(signum)
     raise CtrlC
 
 
 def raise_if_signalled() -> None:
     """Raise for a signal that arrived but whose exception was lost: some libraries catch everything
     while they import (a bare except), and a Ctrl-C in that moment must still stop the command."""
-    if signal.SIGTERM in SIGNALS_SEEN:
+    received = lost_signal()
+    if received == signal.SIGTERM:
         raise Terminated
-    if signal.SIGINT in SIGNALS_SEEN:
+    if received == signal.SIGINT:
         raise CtrlC
+
+
+@contextmanager
+def signals_raise() -> Iterator[None]:
+    """While inside, Ctrl-C raises CtrlC and SIGTERM raises Terminated (a signal the parent told us to
+    ignore, nohup or a background job, stays ignored). One that lands where Python cannot raise it (in a
+    weakref callback while a module imports, in a finalizer) is dropped without the traceback Python
+    would print: it is recorded, and the next checkpoint, or the rig's supervisor, acts on it."""
+    SIGNALS_RECEIVED.clear()
+    handlers = {signal.SIGTERM: _raise_terminated, signal.SIGINT: _raise_ctrl_c}
+    previous = {
+        sig: signal.signal(sig, handler)
+        for sig, handler in handlers.items()
+        if signal.getsignal(sig) is not signal.SIG_IGN
+    }
+    previous_hook = sys.unraisablehook
+
+    def quiet_lost_signal(unraisable: Any) -> None:
+        if not isinstance(unraisable.exc_value, (CtrlC, Terminated)):
+            previous_hook(unraisable)
+
+    sys.unraisablehook = quiet_lost_signal
+    try:
+        yield
+    finally:
+        sys.unraisablehook = previous_hook
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 class OneLineErrors(TyperGroup):
@@ -118,30 +146,22 @@ class OneLineErrors(TyperGroup):
 
         if not standalone_mode:
             return run()
-        handlers = {signal.SIGTERM: _raise_terminated, signal.SIGINT: _raise_ctrl_c}
-        # a signal the parent told us to ignore (nohup, a background job) stays ignored
-        previous = {
-            sig: signal.signal(sig, handler)
-            for sig, handler in handlers.items()
-            if signal.getsignal(sig) is not signal.SIG_IGN
-        }
-        try:
-            code = run()
-        except CtrlC:
-            interrupted()
-        except typer.Abort as exc:
-            if isinstance(exc.__cause__, KeyboardInterrupt):
+        with signals_raise():
+            try:
+                code = run()
+                raise_if_signalled()  # one whose exception was lost while nothing was checking
+            except CtrlC:
                 interrupted()
-            err_console.print("[bold red]aborted[/]")
-            sys.exit(1)
-        except Terminated:
-            err_console.print("[bold red]stopped by SIGTERM[/] — rerun the command to resume")
-            sys.exit(143)
-        except typer.TyperException as exc:  # a usage error (click's ClickException family)
-            _usage_error(exc)
-        finally:
-            for sig, old in previous.items():
-                signal.signal(sig, old)
+            except typer.Abort as exc:
+                if isinstance(exc.__cause__, KeyboardInterrupt):
+                    interrupted()
+                err_console.print("[bold red]aborted[/]")
+                sys.exit(1)
+            except Terminated:
+                err_console.print("[bold red]stopped by SIGTERM[/] — rerun the command to resume")
+                sys.exit(143)
+            except typer.TyperException as exc:  # a usage error (click's ClickException family)
+                _usage_error(exc)
         if code == 130:  # Typer's own answer to a KeyboardInterrupt: say what happened
             interrupted()
         sys.exit(code if isinstance(code, int) else 0)

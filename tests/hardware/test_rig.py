@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -436,3 +437,22 @@ def test_signal_during_stimulation_reaches_the_safe_state(name: str, code: int) 
     assert report["stop_in_s"] <= 0.024  # the stop reaches the device at once and executes within 24 ms
     assert "signal" in report["kinds"]
     assert report["step"] <= 301  # within one control period of the signal
+
+
+def test_a_ctrl_c_whose_exception_was_lost_trips_the_rig_when_the_supervisor_takes_over(
+    bench: Bench,
+) -> None:
+    """A Ctrl-C that landed where Python could not raise it (a weakref callback while a module
+    imported) is still heard: driving the rig afterwards trips to the safe state with exit code 130."""
+    from fesexo.safety import Interrupted
+    from fesexo.signals import SIGNALS_RECEIVED
+
+    _hold(bench, 50, pw_bi=30e-6)
+    SIGNALS_RECEIVED.add(signal.SIGINT)
+    try:
+        with bench.supervisor.signals(), pytest.raises(Interrupted) as stop:
+            _hold(bench, 50, pw_bi=30e-6)
+    finally:
+        SIGNALS_RECEIVED.clear()
+    assert stop.value.exit_code == 130
+    _assert_safe(bench, "signal")
