@@ -73,7 +73,7 @@ def soak(protocol: Protocol, subject: str, session: Path, trials: int = TRIALS) 
         rig.move(model.theta_rest_rad, 2.0)  # from the zero check's reference posture, as fesexo run
         for i in range(trials):
             rig.move(model.theta_rest_rad, 0.3)
-            sim.body.start_trial()
+            sim.body.start_trial(i)
             condition = ("mpc", "mpc-fes")[(i // 10) % 2] if i % 10 == 9 else ("pd", "pd-fes")[i % 2]
             data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
             out.conditions.append(condition)

@@ -104,5 +104,5 @@ def exact_trial(
     (``map_scale`` times the true torque map), the joint zeroed exactly; no session file."""
     with exact_rig(protocol, subject, map_scale) as r:
         r.rig.move(r.start_rad, 1.0)
-        r.sim.body.start_trial()
+        r.sim.body.start_trial(0)
         return run_trial(protocol, r.supervisor, r.rig.loop, condition, r.model, r.trajectory)

@@ -149,8 +149,8 @@ def test_noise_and_drift_make_trials_differ_by_a_few_percent() -> None:
     subject = draw_subject("S05")
     gains = []
     body = Body(subject)
-    for _ in range(30):
-        body.start_trial()
+    for k in range(30):
+        body.start_trial(k)
         gains.append(body.muscles["biceps"].gain)
     assert 0.005 < float(np.std(gains)) < 0.08
     reading = body.sense()

@@ -84,7 +84,8 @@ def lone_trial(session: Session, protocol: Protocol, condition: str, realtime: b
     """One trial of a calibrated subject outside its schedule, written nowhere (benchmarks, sweeps):
     connected as ``run_schedule`` connects (the subject's stimulation ceilings, the zero checked), the
     arm moved to rest and held, then the trial; ``protocol`` may differ from the session's in its
-    controllers' settings."""
+    controllers' settings. A virtual subject meets its first trial's drift each time, so lone trials
+    of two settings are paired."""
     return lone_trial_and_truth(session, protocol, condition, realtime)[0]
 
 
@@ -103,7 +104,7 @@ def lone_trial_and_truth(
         rig.move(model.theta_rest_rad, 2.0)
         rig.hold(0.5)
         if sim is not None:
-            sim.body.start_trial()
+            sim.body.start_trial(0)  # the subject's first trial of a condition, every time
             sim.body.start_recording()
         data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
         sup.release()
@@ -245,8 +246,8 @@ def _run_schedule(
                 rig.hold(0.5)
                 if rig.loop.paced and slot == todo[0]:
                     operator.say(f"1 kHz loop on the wall clock: {rig.loop.scheduling}")
-                if sim is not None:
-                    sim.body.start_trial()  # the virtual subject's recruitment drifts from trial to trial
+                if sim is not None:  # the virtual subject's recruitment drifts from trial to trial
+                    sim.body.start_trial(schedule[:slot].count(cond))
                 header = f"trial {slot + 1}/{len(schedule)} ({cond})"
                 if sim is not None:
                     sim.body.start_recording()

@@ -316,12 +316,27 @@ def test_the_drives_velocity_is_its_encoders_differences_over_its_window() -> No
 # --- FES variability ------------------------------------------------------------------------------
 
 
+def test_a_trials_drift_is_its_repetitions_whatever_the_body_did_before() -> None:
+    subject = draw_subject("S51")
+    fresh = Body(subject, effects=["fes_variability"])
+    fresh.start_trial(3)
+    used = Body(subject, effects=["fes_variability"])
+    for k in (0, 1, 0, 2):
+        used.start_trial(k)
+    used.start_trial(3)
+    assert [m.gain for m in used.muscles.values()] == [m.gain for m in fresh.muscles.values()]
+    used.start_trial(4)
+    assert [m.gain for m in used.muscles.values()] != [m.gain for m in fresh.muscles.values()]
+    with pytest.raises(ValueError, match="counts from 0"):
+        used.start_trial(-1)
+
+
 def test_the_evoked_torque_varies_from_trial_to_trial_at_the_subjects_cv() -> None:
     subject = draw_subject("S51")
     body = Body(subject, effects=["fes_variability"])
     gains = []
-    for _ in range(2000):
-        body.start_trial()
+    for k in range(2000):
+        body.start_trial(k)
         gains.append(body.muscles["biceps"].gain)
     assert np.std(gains) == pytest.approx(subject.fes.trial_cv, rel=0.1)
     assert 0.05 <= subject.fes.trial_cv <= 0.10

@@ -42,7 +42,7 @@ def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials
         carried: tuple[float, float] | None = None  # each trial starts where the last one left off
         for trial in range(TRIALS):
             rig.move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
-            sim.body.start_trial()
+            sim.body.start_trial(trial)
             sim.body.start_recording()
             data = run_trial(
                 p, sup, rig.loop, "mpc-fes-da", model, trajectory, seed=trial, carried_fes_gain=carried

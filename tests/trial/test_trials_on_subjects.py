@@ -42,7 +42,7 @@ def run_conditions(
         for condition in conditions:
             cal.move(model.theta_rest_rad, 2.0)
             cal.hold(0.5)
-            rig.body.start_trial()
+            rig.body.start_trial(0)
             out[condition] = run_trial(protocol, sup, cal.loop, condition, model, trajectory)
             rig.rest(protocol.schedule.inter_trial_rest_s)
         sup.release()

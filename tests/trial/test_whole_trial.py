@@ -56,7 +56,7 @@ def trial_on_rig(protocol: Protocol, condition: str, subject: str = "S09") -> tu
             sup.arm(protocol.stimulation.frequency_hz)
             cal = ArmedRig(protocol, sup, paced=False)
             cal.move(model.theta_rest_rad, 2.0)
-            rig.body.start_trial()
+            rig.body.start_trial(0)
             data = run_trial(protocol, sup, cal.loop, condition, model, trajectory)
             sup.release()
         finally:

@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 
 from fesexo.errors import OperatorStop
+from fesexo.hardware.sim.body import Body
 from fesexo.protocol import Protocol
 from fesexo.session.store import Session
 from fesexo.workflow.calibrate import calibrate
@@ -54,6 +55,38 @@ def test_a_schedule_runs_from_python_with_an_unattended_operator(
     assert result.complete == 2 and result.total == 20 and result.trials_left
     frame = Session.open(path, subject).trials_frame()
     assert list(frame["status"]) == ["complete", "complete"]
+
+
+@pytest.mark.slow
+def test_the_kth_trial_of_each_condition_meets_the_same_drift_also_after_a_resume(
+    calibrated: dict[str, tuple[dict[str, Any], Path]],
+    protocol: Protocol,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The virtual subject's trial-to-trial drift belongs to a condition's k-th trial (paired
+    comparisons of controllers), and a session resumed in a new process meets the same drift."""
+    subject = SUBJECTS[2]
+    path = tmp_path / f"{subject}.h5"
+    shutil.copy(calibrated[subject][1], path)
+    drawn: list[tuple[int, tuple[float, ...]]] = []
+    start_trial = Body.start_trial
+
+    def recording(body: Body, repetition: int) -> None:
+        start_trial(body, repetition)
+        drawn.append((repetition, tuple(m.gain for m in body.muscles.values())))
+
+    monkeypatch.setattr(Body, "start_trial", recording)
+    run_schedule(Session.open(path, subject), protocol, Unattended(), trials=3)
+    run_schedule(Session.open(path, subject), protocol, Unattended(), trials=3)  # a new rig, resumed
+    frame = Session.open(path, subject).trials_frame().sort_values("schedule_index")
+    conditions = list(frame["condition"])
+    assert [rep for rep, _ in drawn] == [conditions[:k].count(c) for k, c in enumerate(conditions)]
+    by_repetition: dict[int, set[tuple[float, ...]]] = {}
+    for rep, gains in drawn:
+        by_repetition.setdefault(rep, set()).add(gains)
+    assert all(len(gains) == 1 for gains in by_repetition.values())  # one drift per repetition
+    assert len({next(iter(g)) for g in by_repetition.values()}) == len(by_repetition)  # and they differ
 
 
 def test_nothing_below_the_cli_imports_the_terminal_ui_or_the_cli() -> None:

@@ -192,7 +192,8 @@ class Body:
             if seed is None
             else np.random.SeedSequence(seed)
         )
-        self._rng = np.random.default_rng(seq.spawn(1)[0])
+        noise_seq, self._drift_seq = seq.spawn(2)
+        self._rng = np.random.default_rng(noise_seq)
         self._normals = _Normals(self._rng)
         self._trial_cv = subject.recruitment_drift if variability is None else variability.trial_cv
         noise_std = subject.torque_noise if variability is None else variability.pulse_cv
@@ -404,10 +405,20 @@ class Body:
             self.tau_exo_nm + exo.torque_noise_nm * self._normals(),
         )
 
-    def start_trial(self) -> None:
-        """A new trial: the recruitment gain drifts by a few percent (FES is the uncertain source)."""
-        for m in self.muscles.values():
-            m.gain = 1.0 + (self._trial_cv * float(self._rng.standard_normal()) if self.noise else 0.0)
+    def start_trial(self, repetition: int) -> None:
+        """A new trial, its condition's `repetition`-th (from 0): each muscle's recruitment gain drifts
+        by a few percent (FES is the uncertain source). The drift is the subject's for that repetition,
+        whatever the condition and whatever ran before: the k-th trials of two conditions meet the same
+        muscles (common random numbers, so a comparison of controllers on the virtual subject is paired
+        trial by trial), and a resumed session meets the drift it would have met in one go."""
+        if repetition < 0:
+            raise ValueError(f"a trial's repetition counts from 0, not {repetition}")
+        spawn_key = (*self._drift_seq.spawn_key, repetition)
+        draws = np.random.default_rng(
+            np.random.SeedSequence(self._drift_seq.entropy, spawn_key=spawn_key)
+        ).standard_normal(len(self.muscles))
+        for m, z in zip(self.muscles.values(), draws, strict=True):
+            m.gain = 1.0 + (self._trial_cv * float(z) if self.noise else 0.0)
 
     def place(self, theta_rad: float) -> None:
         """The operator holds the arm still at this angle (forearm, link and rotor together)."""
