@@ -27,7 +27,8 @@ from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.sim.stimulator import PtyDevice, StimulationOutputs
 from fesexo.hardware.stimulator import RehaStim2
 from fesexo.protocol import Protocol
-from fesexo.safety import Supervisor, supervise
+from fesexo.safety import Interrupted, Supervisor, supervise
+from fesexo.signals import SIGNALS_RECEIVED
 
 
 @dataclass
@@ -444,9 +445,6 @@ def test_a_ctrl_c_whose_exception_was_lost_trips_the_rig_when_the_supervisor_tak
 ) -> None:
     """A Ctrl-C that landed where Python could not raise it (a weakref callback while a module
     imported) is still heard: driving the rig afterwards trips to the safe state with exit code 130."""
-    from fesexo.safety import Interrupted
-    from fesexo.signals import SIGNALS_RECEIVED
-
     _hold(bench, 50, pw_bi=30e-6)
     SIGNALS_RECEIVED.add(signal.SIGINT)
     try:
