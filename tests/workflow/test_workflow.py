@@ -65,7 +65,8 @@ def test_the_kth_trial_of_each_condition_meets_the_same_drift_also_after_a_resum
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """The virtual subject's trial-to-trial drift belongs to a condition's k-th trial (paired
-    comparisons of controllers), and a session resumed in a new process meets the same drift."""
+    comparisons of controllers), and a session resumed on a new rig (as a new `fesexo run` process
+    builds) meets the same drift."""
     subject = SUBJECTS[2]
     path = tmp_path / f"{subject}.h5"
     shutil.copy(calibrated[subject][1], path)
