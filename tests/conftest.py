@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -13,6 +14,15 @@ from typing import Any
 import pytest
 
 from fesexo.protocol import Protocol, default_protocol_path, load_protocol
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Ctrl-C as an operator's terminal sends it: the tests send SIGINT to fesexo, in this process and to
+    its subprocesses. Started as a background job or under nohup, pytest inherits SIGINT ignored, which
+    fesexo keeps ignored by design (and its subprocesses would inherit); the tests start from the
+    default instead."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
