@@ -27,7 +27,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from fesexo.control.mpc import FEASIBILITY_TOL, CostShift, MPCResult, discretized_plant, solver_for
+from fesexo.control.mpc import (
+    FEASIBILITY_TOL,
+    CostShift,
+    MPCResult,
+    VectorFunction,
+    discretized_plant,
+    solver_for,
+)
 from fesexo.dynamics import MuscleDynamics, PlantParams, activation_zoh
 from fesexo.protocol import MPCSettings
 
@@ -96,7 +103,7 @@ class DelayAwareMPC:
         violation = ca.fmax(ca.mmax(lbz_mx - z), ca.mmax(z - ubz_mx))
         first = ca.vertcat(z[0], z[n], z[n + self._nalpha[0]])
         outputs = ca.vertcat(first, *blocks, predicted(z, p_mx), z[0:n], violation)
-        self._step = ca.Function("delay_mpc_step", [w_mx], [outputs])
+        self._step = VectorFunction(ca.Function("delay_mpc_step", [w_mx], [outputs]))
 
     def _qp(self) -> tuple[dict[str, Any], ca.Function]:
         """The condensed QP, and the FES torque it predicts at each step as a function of (z, p)."""
@@ -200,7 +207,7 @@ class DelayAwareMPC:
         self._e = s.forgetting_factor * self._e + s.sample_time_s * (theta - theta_d0)
         shift = self._shift.update(theta - theta_d0)
         w[2], w[3], w[4] = self._e, s.r_m_exo * (1.0 - shift) + s.r_m_fes * shift, self._u_prev[0]
-        out = np.asarray(self._step(w)).ravel()
+        out = self._step(w)
         u0, self._warm, violation = out[0:3], out[3 : 3 + self._nz], out[-1]
         predicted = out[3 + self._nz : 3 + self._nz + n]
         # the plan over the horizon: the FES torque it expects at the joint, and its exo torque

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fesexo.control.allocation import FesAllocator
-from fesexo.control.mpc import LinearMPC
+from fesexo.control.mpc import LinearMPC, VectorFunction
 from fesexo.control.pd import FesProportional, PDController
 from fesexo.dynamics import PlantParams, rk4_step
 from fesexo.protocol import Protocol
@@ -98,3 +99,18 @@ def test_the_mpc_discretization_is_the_exact_matrix_exponential(norm: float) -> 
     sym = ca.SX.sym("m", 5, 5)
     ours = np.asarray(ca.Function("expm", [sym], [_expm(sym)])(m))
     assert np.allclose(ours, expm(m), rtol=1e-12, atol=1e-13)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3))
+def test_a_buffered_casadi_function_gives_what_the_function_gives_in_a_new_array(x: list[float]) -> None:
+    w = ca.MX.sym("w", 3)
+    f = ca.Function("f", [w], [ca.vertcat(w[0] * w[1] - ca.sin(w[2]), ca.fmax(w[0], w[2]) / 3.0)])
+    buffered = VectorFunction(f)
+    first = buffered(np.asarray(x))
+    np.testing.assert_array_equal(first, np.asarray(f(np.asarray(x))).ravel())
+    second = buffered(np.asarray(x[::-1]))
+    np.testing.assert_array_equal(first, np.asarray(f(np.asarray(x))).ravel())  # not overwritten
+    np.testing.assert_array_equal(second, np.asarray(f(np.asarray(x[::-1]))).ravel())
+    with pytest.raises(ValueError):
+        buffered(np.zeros(4))  # an input of another size is refused, not truncated
