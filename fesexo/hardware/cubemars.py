@@ -101,7 +101,7 @@ class MitCodec:
     """The MIT-mode frames of one motor model, its five fields' mappings computed once (a driver
     and a simulated drive each hold one: a frame is coded every period)."""
 
-    __slots__ = ("kd", "kp", "model", "position", "torque", "velocity")
+    __slots__ = ("_torque_only_head", "kd", "kp", "model", "position", "torque", "velocity")
 
     def __init__(self, m: MotorModel) -> None:
         self.model = m
@@ -110,6 +110,9 @@ class MitCodec:
         self.kp = _Field(0.0, m.kp_max, 12)
         self.kd = _Field(0.0, m.kd_max, 12)
         self.torque = _Field(-m.torque_max_nm, m.torque_max_nm, 12)
+        # a pure torque set-point's first six bytes and the top of the seventh (p = v = K_p = K_d = 0)
+        zero = self.encode_command(MotorCommand())
+        self._torque_only_head = (zero[:6], zero[6] & 0xF0)
 
     def encode_command(self, cmd: MotorCommand) -> bytes:
         """The 8 data bytes of a command frame."""
@@ -122,6 +125,13 @@ class MitCodec:
             p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF,
             kd >> 4, ((kd & 0xF) << 4) | (t >> 8), t & 0xFF,
         ))  # fmt: skip
+
+    def encode_torque_command(self, torque_nm: float) -> bytes:
+        """``encode_command(MotorCommand(torque_nm=torque_nm))``, its four zero fields coded once (the
+        host sends one every period)."""
+        t = self.torque.encode(torque_nm)
+        head, kd_low = self._torque_only_head
+        return head + bytes((kd_low | (t >> 8), t & 0xFF))
 
     def decode_command(self, data: bytes) -> MotorCommand | Special:
         """A frame the drive receives: a special frame or a set-point."""

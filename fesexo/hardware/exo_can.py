@@ -173,7 +173,7 @@ class ExoDrive:
         z = self.zero
         if z is None:
             raise JointZeroError("the joint has no zero", hint="run the zeroing step first")
-        return self.command(MotorCommand(torque_nm=z.drive_torque_nm(tau_nm)))
+        return self._joint_exchange(self.codec.encode_torque_command(z.drive_torque_nm(tau_nm)))
 
     def disable(self) -> JointState | None:
         """Zero torque, then exit motor mode (with or without a zero: releasing always works)."""

@@ -143,6 +143,18 @@ def test_cubemars_refuses_nan() -> None:
 models = st.sampled_from(sorted(MOTOR_MODELS))
 
 
+@given(models, st.floats(allow_nan=True, allow_infinity=True))
+def test_a_pure_torque_set_point_codes_as_the_full_command_does(name: str, torque_nm: float) -> None:
+    codec = cm.codec(MOTOR_MODELS[name])
+    try:
+        full = codec.encode_command(cm.MotorCommand(torque_nm=torque_nm))
+    except ProtocolError:
+        with pytest.raises(ProtocolError):
+            codec.encode_torque_command(torque_nm)
+        return
+    assert codec.encode_torque_command(torque_nm) == full
+
+
 @given(
     models, st.floats(-20, 20), st.floats(-100, 100), st.floats(0, 600), st.floats(0, 6), st.floats(-80, 80)
 )

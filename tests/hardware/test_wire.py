@@ -7,6 +7,8 @@ from collections.abc import Iterator
 
 import can
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fesexo.hardware.sim.wire import SimulatedCanBus
 
@@ -62,3 +64,25 @@ def test_a_shut_down_node_refuses_to_receive(pair: tuple[SimulatedCanBus, Simula
     a.shutdown()
     with pytest.raises(can.CanOperationError):
         a.recv(timeout=0.0)
+
+
+@given(
+    st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans(), st.booleans(), st.booleans(), st.booleans()
+)
+def test_a_received_frame_is_the_sent_frame_in_every_field_but_its_stamp(
+    arbitration_id: int, payload: bytes, extended: bool, remote: bool, brs: bool, esi: bool
+) -> None:
+    a, b = SimulatedCanBus("wire-copy"), SimulatedCanBus("wire-copy", clock=lambda: 7.0)
+    try:
+        sent = can.Message(
+            arbitration_id=arbitration_id, data=payload, is_extended_id=extended, is_remote_frame=remote,
+            is_rx=False, bitrate_switch=brs, error_state_indicator=esi, dlc=len(payload),
+        )  # fmt: skip
+        b.send(sent)
+        got = a.recv(timeout=0.1)
+        assert got is not None and got is not sent and got.data is not sent.data
+        assert got.equals(sent, timestamp_delta=None, check_channel=False, check_direction=False)
+        assert (got.timestamp, got.is_rx, got.channel) == (7.0, True, "wire-copy")
+    finally:
+        a.shutdown()
+        b.shutdown()
