@@ -248,9 +248,8 @@ def _run_schedule(
                     operator.say(f"1 kHz loop on the wall clock: {rig.loop.scheduling}")
                 if sim is not None:  # the virtual subject's recruitment drifts from trial to trial
                     sim.body.start_trial(schedule[:slot].count(cond))
-                header = f"trial {slot + 1}/{len(schedule)} ({cond})"
-                if sim is not None:
                     sim.body.start_recording()
+                header = f"trial {slot + 1}/{len(schedule)} ({cond})"
                 try:
                     with operator.trial_view(header) as view:
                         seed = trial_seed(subject, slot, protocol.rig.cohort_seed)
