@@ -3,8 +3,9 @@
 The protocol's horizon and sampling time; lockstep simulated rig, so every solver sees the same
 subject and the same trajectory. "Solve time" is the whole controller call (linearization,
 discretization, argument packing, solve). Tracking figures beside each solver show what a faster
-solver costs in accuracy (target: default p99 ≤ 1 ms, ≥ 5× faster than IPOPT's p99, RMS within 5 %),
-and the delay-aware shared control's solve on the same trial (its own horizon: target p99 ≤ 1 ms).
+solver costs in accuracy (target: default p99 ≤ 1 ms, ≥ 5× faster than IPOPT's p99, RMS at most
+5 % above IPOPT's), and the delay-aware shared control's solve on the same trial (its own horizon:
+target p99 ≤ 1 ms).
 It also times the hand-over of a request to the wall clock's worker process (`ProcessSolver.submit`,
 which the 1 kHz loop calls and which must not wait for the solve: target p99 ≤ 0.2 ms).
 
@@ -107,7 +108,8 @@ def main() -> dict[str, object]:
         "default": default,
         "default_p99_le_1ms": d["p99_ms"] <= 1.0,
         "default_5x_faster_than_ipopt_p99": ipopt["p99_ms"] / d["p99_ms"] >= 5.0,
-        "tracking_within_5pct_of_ipopt": abs(d["rms_error_deg"] / ipopt["rms_error_deg"] - 1.0) <= 0.05,
+        # the target is accuracy lost to speed: tracking better than IPOPT's meets it
+        "tracking_no_worse_than_ipopt_by_5pct": d["rms_error_deg"] <= 1.05 * ipopt["rms_error_deg"],
         "delay_aware_p99_le_1ms": delay_aware["p99_ms"] <= 1.0,
     }
     hand = handover(c)
