@@ -11,6 +11,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import h5py
+import numpy as np
 import pytest
 
 from fesexo.protocol import Protocol, default_protocol_path, load_protocol
@@ -97,3 +99,26 @@ def calibrated_ideal(
     folder = tmp_path_factory.mktemp("ideal")
     protocol_file = protocol.derive(IDEAL_GEARED).save(folder / "ideal.toml")
     return _calibrate_all(folder / "sessions", protocol_file)
+
+
+def hdf5_group(path: Path, group: str) -> dict[str, Any]:
+    """Every dataset's values and every attribute under a group of an HDF5 file, by path (plain h5py)."""
+    out: dict[str, Any] = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name: str, obj: Any) -> None:
+            for key, value in obj.attrs.items():
+                out[f"{name}@{key}"] = value
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj[()]
+
+        f[group].visititems(visit)
+        out.update({f"@{key}": value for key, value in f[group].attrs.items()})
+    return out
+
+
+def same_values(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """The same keys, each with the same value (arrays element by element, NaN equal to NaN)."""
+    return a.keys() == b.keys() and all(
+        np.array_equal(a[k], b[k], equal_nan=np.asarray(a[k]).dtype.kind == "f") for k in a
+    )

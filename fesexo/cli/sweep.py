@@ -42,13 +42,24 @@ def run_sweep(
     tasks = sweep_tasks(root, points, ids)
     per_task = units_total(base)
     todo = [t for t in tasks if units_done(t.path, t.subject) < per_task]  # a rerun does what is missing
+    shared = sum(1 for t in tasks if t.calibration_from)
     console.print(
         f"sweep: {len(points)} points × {subjects} virtual subjects in {root}; "
         f"{len(tasks) - len(todo)} of {len(tasks)} already done; "
         + (f"on the Dask cluster at {scheduler}" if scheduler else f"{jobs} at a time")
+        + (
+            f"; {shared} calibrations shared between points that differ in trial settings only"
+            if shared
+            else ""
+        )
     )
     started = time.monotonic()
-    results = run_with_progress(executor_for(scheduler, jobs), todo, per_task) if todo else {}
+    executor = executor_for(scheduler, jobs)
+    results: dict[str, str] = {}
+    # the points that calibrate their subjects first, then those that start from their calibrations
+    for phase in ([t for t in todo if not t.calibration_from], [t for t in todo if t.calibration_from]):
+        if phase:
+            results.update(run_with_progress(executor, phase, per_task))
     errors = {label: why for label, why in results.items() if why}
     console.print(f"sweep finished in {time.monotonic() - started:.0f} s")
     for label, why in errors.items():

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import json
 from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +29,17 @@ from fesexo.protocol.schema import (
     TrajectorySettings,
 )
 
+# The settings only trials read: a calibration (the workflow's and its procedures') reads none of them,
+# so protocols that differ only here calibrate a subject alike (tests/workflow/test_shared_calibration.py
+# holds two such calibrations of a virtual subject equal, number for number).
+TRIAL_ONLY_SETTINGS: dict[str, Any] = {
+    "study": True,
+    "conditions": True,
+    "schedule": True,
+    "trajectory": True,
+    "control": {"model", "pd", "pd_fes", "mpc", "mpc_latency", "allocation"},
+}
+
 
 @dataclass(frozen=True)
 class Protocol:
@@ -45,6 +58,14 @@ class Protocol:
     @property
     def name(self) -> str:
         return self.settings.study.name
+
+    @cached_property
+    def calibration_sha256(self) -> str:
+        """What identifies the calibration this protocol runs: every validated setting but the trials'
+        own (TRIAL_ONLY_SETTINGS). Protocols with the same calibrate a subject the same way, so on the
+        simulated rig one calibration serves them all (a sweep over controller settings)."""
+        settings = self.settings.model_dump(mode="json", exclude=TRIAL_ONLY_SETTINGS)
+        return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
 
     @property
     def description(self) -> str:

@@ -391,6 +391,34 @@ class TorqueMapRecord:
     fit: dict[str, Any]
 
 
+def _new_session_path(path: Path) -> Path:
+    """The path of a session about to be created: refused if one is there (never recorded twice)."""
+    path = Path(path)
+    if path.exists():
+        raise SessionError(
+            f"session file {path} already exists",
+            hint="rerun without changing it to resume, or choose another subject id",
+        )
+    return path
+
+
+def _init_file(f: h5py.File, protocol: Protocol) -> None:
+    """A new session file's own parts: its format, the protocol as run and an empty events log."""
+    text = h5py.string_dtype("utf-8")
+    f.attrs["format_version"] = FORMAT_VERSION
+    f.attrs["fesexo_version"] = __version__
+    f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    f.attrs["protocol_sha256"] = protocol.sha256
+    f.create_dataset("protocol", data=protocol.text, dtype=text)
+    trajectory = f.create_dataset("protocol_trajectory", data=protocol.trajectory.csv_text, dtype=text)
+    trajectory.attrs["file"] = protocol.trajectory.file.name
+    trajectory.attrs["unit"] = ""  # CSV text (its own columns say their units)
+    events = f.create_group("events")
+    for name, unit in (("time", "s"), ("kind", ""), ("detail", "")):
+        dtype = float if name == "time" else text
+        events.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype).attrs["unit"] = unit
+
+
 class Session:
     """One subject's session file, the only owner of its layout: creating and opening it, the atomic
     durable update, and typed reads and writes of every part.
@@ -416,35 +444,52 @@ class Session:
     ) -> Session:
         """A new session file; refuses to overwrite one that exists (a session is never recorded twice),
         and a protocol that differs from its own text (it would record what it does not run)."""
-        path = Path(path)
-        if path.exists():
-            raise SessionError(
-                f"session file {path} already exists",
-                hint="rerun without changing it to resume, or choose another subject id",
-            )
+        path = _new_session_path(path)
         protocol.check_identity()
         path.parent.mkdir(parents=True, exist_ok=True)
         session = cls(path, subject_id)
-        text = h5py.string_dtype("utf-8")
 
         def init(f: h5py.File) -> None:
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["fesexo_version"] = __version__
-            f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-            f.attrs["protocol_sha256"] = protocol.sha256
-            f.create_dataset("protocol", data=protocol.text, dtype=text)
-            trajectory = f.create_dataset(
-                "protocol_trajectory", data=protocol.trajectory.csv_text, dtype=text
-            )
-            trajectory.attrs["file"] = protocol.trajectory.file.name
-            trajectory.attrs["unit"] = ""  # CSV text (its own columns say their units)
+            _init_file(f, protocol)
             _write_tree(f.create_group("subject"), {"id": subject_id, **subject_attrs})
             if truth is not None:
                 _write_tree(f.create_group("simulator/truth"), truth)
-            events = f.create_group("events")
-            for name, unit in (("time", "s"), ("kind", ""), ("detail", "")):
-                dtype = float if name == "time" else text
-                events.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype).attrs["unit"] = unit
+
+        session._atomic(init, new=True)
+        return session
+
+    @classmethod
+    def create_with_calibration(cls, path: Path, protocol: Protocol, donor: Session) -> Session:
+        """A new session of ``donor``'s subject under ``protocol`` that starts where the donor's
+        calibration ended: its subject details, simulator truth and calibration steps copied, the donor
+        named in the file (``calibration_source``). Refused unless the donor's calibration is complete
+        and ``protocol`` calibrates as the donor's protocol does (Protocol.calibration_sha256): on the
+        simulated rig the copy is then the calibration ``protocol`` would run, number for number."""
+        path = _new_session_path(path)
+        if donor.protocol().calibration_sha256 != protocol.calibration_sha256:
+            raise SessionError(
+                f"{donor.path} was calibrated under settings that differ from this protocol's calibration",
+                hint="share a calibration only between protocols that differ in trial settings "
+                "(conditions, schedule, trajectory, controllers); calibrate this one itself",
+            )
+        missing = [s for s in STEPS if s not in donor.steps_done()]
+        if missing:
+            raise SessionError(
+                f"{donor.path} has no complete calibration to share (missing {', '.join(missing)})",
+                hint=f"finish it first: fesexo calibrate --subject {donor.subject_id}",
+            )
+        protocol.check_identity()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        session = cls(path, donor.subject_id)
+
+        def init(f: h5py.File) -> None:
+            _init_file(f, protocol)
+            with donor._read() as source:
+                for group in ("subject", "simulator/truth", "calibration"):
+                    if group in source:
+                        source.copy(source[group], f, name=group)
+                f.attrs["calibration_source_file"] = donor.path.name
+                f.attrs["calibration_source_protocol_sha256"] = _text(source.attrs["protocol_sha256"])
 
         session._atomic(init, new=True)
         return session
@@ -492,6 +537,15 @@ class Session:
     def steps_done(self) -> list[str]:
         with self._read() as f:
             return _steps_done(f)
+
+    def calibration_source(self) -> tuple[str, str] | None:
+        """Where this session's calibration was copied from (Session.create_with_calibration): the
+        donor session's file name and its protocol's hash; None for a calibration run here."""
+        with self._read() as f:
+            if "calibration_source_file" not in f.attrs:
+                return None
+            a = f.attrs
+            return _text(a["calibration_source_file"]), _text(a["calibration_source_protocol_sha256"])
 
     def subject(self) -> dict[str, Any]:
         """The subject's details as entered (id, forearm measures in m, rig, checklist)."""

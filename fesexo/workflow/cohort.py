@@ -45,6 +45,9 @@ class SubjectTask:
     subject: str
     protocol_file: str
     sessions: str
+    # a session of the same subject under a protocol that calibrates alike, whose calibration this task's
+    # new session starts from when it is complete (a sweep's other points; '' for none)
+    calibration_from: str = ""
 
     @property
     def path(self) -> Path:
@@ -118,6 +121,7 @@ def run_subject(task: SubjectTask, report: Report) -> str:
     operator.tell("starting")
     try:
         protocol = load_protocol(Path(task.protocol_file))
+        _share_calibration(task, protocol, operator)
         result = calibrate(task.path, task.subject, protocol, operator)
         run_schedule(result.session, protocol, operator)
     except FesexoError as exc:
@@ -125,6 +129,18 @@ def run_subject(task: SubjectTask, report: Report) -> str:
         return exc.message + (f" — fix: {exc.hint}" if exc.hint else "")
     operator.tell("done")
     return ""
+
+
+def _share_calibration(task: SubjectTask, protocol: Protocol, operator: _Reporting) -> None:
+    """A new session that starts from the task's donor calibration, if the donor finished one; else the
+    task calibrates its subject itself (the same numbers, in the time a calibration takes)."""
+    donor_path = Path(task.calibration_from)
+    if not task.calibration_from or task.path.exists() or not donor_path.exists():
+        return
+    donor = Session.open(donor_path, task.subject)
+    if set(donor.steps_done()) >= set(STEPS):
+        Session.create_with_calibration(task.path, protocol, donor)
+        operator.tell("calibration shared")
 
 
 class Executor(Interface):

@@ -24,6 +24,7 @@ from typing import Any
 
 from fesexo.errors import ConfigError
 from fesexo.protocol import Protocol, load_protocol
+from fesexo.session.store import session_path
 from fesexo.workflow.cohort import SubjectTask
 
 MANIFEST = "sweep.json"
@@ -138,9 +139,18 @@ def write_sweep(root: Path, base: Protocol, points: list[SweepPoint]) -> None:
 
 
 def sweep_tasks(root: Path, points: list[SweepPoint], subjects: list[str]) -> list[SubjectTask]:
-    """One task per subject per point."""
-    return [
-        SubjectTask(f"{p.name}/{s}", s, str(p.folder(root) / "protocol.toml"), str(p.sessions(root)))
-        for p in points
-        for s in subjects
-    ]
+    """One task per subject per point. A point whose protocol calibrates as an earlier point's does
+    (Protocol.calibration_sha256: it changes trial settings only) shares that point's calibration of
+    each subject: its tasks name the earlier point's sessions (``calibration_from``) and run after them."""
+    first_of: dict[str, SweepPoint] = {}
+    tasks = []
+    for p in points:
+        donor = first_of.setdefault(p.protocol.calibration_sha256, p)
+        for s in subjects:
+            source = "" if donor is p else str(session_path(donor.sessions(root), s))
+            tasks.append(
+                SubjectTask(
+                    f"{p.name}/{s}", s, str(p.folder(root) / "protocol.toml"), str(p.sessions(root)), source
+                )
+            )
+    return tasks

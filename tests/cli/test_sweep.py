@@ -17,10 +17,11 @@ from pathlib import Path
 import h5py
 import pytest
 
-from fesexo.protocol import Protocol
+from fesexo.protocol import Protocol, load_protocol
+from fesexo.session.store import Session
 from fesexo.workflow.cohort import units_done, units_total
 from fesexo.workflow.sweep import grid_points, listed_point, point_name
-from tests.conftest import fesexo_cli
+from tests.conftest import fesexo_cli, hdf5_group, same_values
 from tests.quick import QUICK_SESSION
 
 GRID = "control.mpc.r_du_fes=10,100"
@@ -49,6 +50,13 @@ def _check_complete(folder: Path, protocol: Protocol) -> None:
                 assert "calibration/torque_map" in f
             assert units_done(path, subject) == total
         assert not list((folder / point / "sessions").glob(".*.tmp"))
+    # the second point changes a trial setting only: it starts from the first point's calibrations
+    first = load_protocol(folder / POINTS[0] / "protocol.toml")
+    for subject in SUBJECTS:
+        own, shared = (folder / p / "sessions" / f"{subject}.h5" for p in POINTS)
+        assert Session.open(own).calibration_source() is None
+        assert Session.open(shared).calibration_source() == (f"{subject}.h5", first.sha256)
+        assert same_values(hdf5_group(own, "calibration"), hdf5_group(shared, "calibration"))
     with open(folder / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert {(r["point"], r["subject"], r["condition"]) for r in rows} == {
@@ -125,7 +133,7 @@ def test_a_sweep_runs_locally_and_its_rerun_on_a_dask_cluster_survives_a_worker_
         os.kill(pid, signal.SIGKILL)
         out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, out[-3000:] + err[-3000:]
-    assert "2 of 4 already done" in out and "on the Dask cluster at" in out
+    assert "2 of 4 already done" in out and "on the Dask cluster at" in out and "2 calibrations shared" in out
     # the tasks' own progress reports: both subjects done, neither by the killed worker
     assert out.count("done (tcp://") == 2 and f"done ({victim})" not in out
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # the rest untouched
