@@ -65,7 +65,8 @@ def _child(tree: str, what: str, session_path: str, out: str) -> None:
     Path(out).write_text(json.dumps(result), encoding="utf-8")
 
 
-def _export(revision: str) -> Path:
+def export_tree(revision: str) -> Path:
+    """The package and protocols of a revision, exported once into bench/.work/tree-<sha>/."""
     sha = subprocess.run(
         ["git", "-C", str(ROOT), "rev-parse", "--short", revision], check=True, capture_output=True, text=True
     ).stdout.strip()
@@ -114,7 +115,7 @@ def main() -> None:
     from fesexo.protocol import load_protocol
 
     session_path = calibrated(load_protocol())
-    trees = {"before": _export(args.revision), "after": ROOT}
+    trees = {"before": export_tree(args.revision), "after": ROOT}
     speeds: dict[str, dict[str, list[float]]] = {t: {c: [] for c in CONDITIONS} for t in trees}
     identical = True
     for r in range(args.rounds):
