@@ -38,10 +38,14 @@ def summarize(session: Session) -> dict[str, Any]:
         "subject": str(subject["id"]),
         "rig": str(subject.get("rig_kind", "hardware")),
         "steps_done": session.steps_done(),
+        "calibration_source": None,
         "calibration": {},
         "trials": [],
         "events": [],
     }
+    source = session.calibration_source()
+    if source is not None:
+        out["calibration_source"] = {"file": source[0], "protocol_sha256": source[1]}
     cal: dict[str, Any] = out["calibration"]
     curves: dict[str, RecruitmentCurve] = {}
     if "zero" in out["steps_done"]:
@@ -178,6 +182,12 @@ def show(
         f"[bold]{summary['subject']}[/] ({summary['rig']} rig) — steps done: "
         f"{', '.join(summary['steps_done']) or 'none'}"
     )
+    source = summary["calibration_source"]
+    if source is not None:
+        console.print(
+            f"calibration copied from {source['file']} of protocol {source['protocol_sha256'][:12]}… "
+            "(it calibrates as this session's protocol does)"
+        )
     cal = summary["calibration"]
     if "zero" in cal:
         z = cal["zero"]

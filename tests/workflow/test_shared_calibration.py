@@ -7,7 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from typer.testing import CliRunner
 
+from fesexo.cli import app
 from fesexo.errors import SessionError
 from fesexo.protocol import Protocol
 from fesexo.session.store import Session
@@ -92,6 +94,11 @@ def test_a_shared_calibration_is_the_one_the_protocol_would_run_and_the_trials_a
     own = calibrate(tmp_path / "own" / "V01.h5", "V01", trials, Unattended()).session
     shared = Session.create_with_calibration(tmp_path / "shared" / "V01.h5", trials, donor)
     assert shared.calibration_source() == ("V01.h5", base.sha256) and own.calibration_source() is None
+    shown = CliRunner().invoke(app, ["session", "show", "V01", "--sessions", str(shared.path.parent)])
+    assert (
+        shown.exit_code == 0
+        and f"calibration copied from V01.h5 of protocol {base.sha256[:12]}" in shown.output
+    )
     for group in ("calibration", "subject", "simulator/truth"):
         assert same_values(hdf5_group(own.path, group), hdf5_group(shared.path, group)), group
     assert calibrate(shared.path, "V01", trials, Unattended()).session.steps_done() == own.steps_done()
