@@ -445,18 +445,13 @@ class Session:
         """A new session file; refuses to overwrite one that exists (a session is never recorded twice),
         and a protocol that differs from its own text (it would record what it does not run)."""
         path = _new_session_path(path)
-        protocol.check_identity()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        session = cls(path, subject_id)
 
-        def init(f: h5py.File) -> None:
-            _init_file(f, protocol)
+        def fill(f: h5py.File) -> None:
             _write_tree(f.create_group("subject"), {"id": subject_id, **subject_attrs})
             if truth is not None:
                 _write_tree(f.create_group("simulator/truth"), truth)
 
-        session._atomic(init, new=True)
-        return session
+        return cls._new(path, subject_id, protocol, fill)
 
     @classmethod
     def create_with_calibration(cls, path: Path, protocol: Protocol, donor: Session) -> Session:
@@ -478,18 +473,30 @@ class Session:
                 f"{donor.path} has no complete calibration to share (missing {', '.join(missing)})",
                 hint=f"finish it first: fesexo calibrate --subject {donor.subject_id}",
             )
-        protocol.check_identity()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        session = cls(path, donor.subject_id)
 
-        def init(f: h5py.File) -> None:
-            _init_file(f, protocol)
+        def fill(f: h5py.File) -> None:
             with donor._read() as source:
                 for group in ("subject", "simulator/truth", "calibration"):
                     if group in source:
                         source.copy(source[group], f, name=group)
                 f.attrs["calibration_source_file"] = donor.path.name
                 f.attrs["calibration_source_protocol_sha256"] = _text(source.attrs["protocol_sha256"])
+
+        return cls._new(path, donor.subject_id, protocol, fill)
+
+    @classmethod
+    def _new(
+        cls, path: Path, subject_id: str, protocol: Protocol, fill: Callable[[h5py.File], None]
+    ) -> Session:
+        """Write a new session file in one atomic step: its own parts (_init_file), then ``fill``'s;
+        refuses a protocol that differs from its own text (it would record what it does not run)."""
+        protocol.check_identity()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        session = cls(path, subject_id)
+
+        def init(f: h5py.File) -> None:
+            _init_file(f, protocol)
+            fill(f)
 
         session._atomic(init, new=True)
         return session
