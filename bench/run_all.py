@@ -10,12 +10,21 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench import calibration_and_report, lockstep_throughput, mpc_solvers, realtime_loop, session_size, study
+from bench import (
+    calibration_and_report,
+    lockstep_throughput,
+    mpc_solvers,
+    realtime_loop,
+    sample_cost,
+    session_size,
+    study,
+)
 
 if __name__ == "__main__":
     for bench in (
         mpc_solvers,
         lockstep_throughput,
+        sample_cost,
         realtime_loop,
         study,
         calibration_and_report,
