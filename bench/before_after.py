@@ -23,6 +23,7 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 CONDITIONS = ("pd", "pd-fes", "mpc", "mpc-fes", "mpc-fes-da")
@@ -86,7 +87,7 @@ def export_tree(revision: str) -> Path:
     return tree
 
 
-def _run(tree: Path, what: str, session_path: Path) -> dict[str, float]:
+def _run(tree: Path, what: str, session_path: Path) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         out = str(Path(tmp) / "out.json")
         env = {**os.environ, "PYTHONPATH": str(tree)}
@@ -95,11 +96,11 @@ def _run(tree: Path, what: str, session_path: Path) -> dict[str, float]:
             check=True,
             env=env,
         )
-        figures: dict[str, float] = json.loads(Path(out).read_text(encoding="utf-8"))
+        figures: dict[str, Any] = json.loads(Path(out).read_text(encoding="utf-8"))
         if what == "trials":
             import numpy as np
 
-            figures["_arrays"] = dict(np.load(out + ".npz"))  # type: ignore[assignment]
+            figures["_arrays"] = dict(np.load(out + ".npz"))
     return figures
 
 

@@ -32,6 +32,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.before_after import CALIBRATED, CALIBRATION_TARGET_S
+from bench.before_after import TARGETS as TRIAL_TARGETS
 from bench.common import run_one_trial, save, table
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
@@ -41,10 +43,6 @@ from fesexo.protocol import load_protocol
 from fesexo.session.store import session_path
 from fesexo.workflow.calibrate import calibrate
 from fesexo.workflow.operator import Unattended
-
-TRIAL_TARGETS = {"pd": 25.0, "mpc-fes": 12.0}  # × real time (issue #19)
-CALIBRATION_TARGET_S = 10.0
-CALIBRATED = "G07"  # a virtual subject calibration succeeds on (as in bench/before_after.py)
 
 
 @dataclass
