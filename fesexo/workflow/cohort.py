@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 from typing import Protocol as Interface
 
-from fesexo.errors import ConfigError, FesexoError, SessionError
+from fesexo.errors import ConfigError, FesexoError, OperatorStop, SessionError
 from fesexo.protocol import Protocol, load_protocol
 from fesexo.session.store import STEPS, Session, session_path
 from fesexo.workflow.calibrate import calibrate
@@ -65,6 +65,11 @@ class TaskReport:
 
 
 Report = Callable[[TaskReport], None]
+StopRequested = Callable[[], bool]  # the task's operator has asked it to stop (checked between steps)
+
+
+def _never() -> bool:
+    return False
 
 
 def virtual_subject_ids(n: int) -> list[str]:
@@ -94,36 +99,52 @@ def _worker_name() -> str:
 
 
 class _Reporting(Unattended):
-    """An unattended operator that reports the task's progress at each step and each trial."""
+    """An unattended operator that reports the task's progress at each step and each trial, and stops
+    the task there once its own operator asks (the step or trial before it is durable, the next one
+    has not begun)."""
 
-    def __init__(self, task: SubjectTask, report: Report) -> None:
+    def __init__(self, task: SubjectTask, report: Report, stop_requested: StopRequested = _never) -> None:
         super().__init__()
-        self._task, self._report = task, report
+        self._task, self._report, self._stop_requested = task, report, stop_requested
 
     def tell(self, state: str) -> None:
         t = self._task
         self._report(TaskReport(t.label, units_done(t.path, t.subject), state, _worker_name()))
 
+    def check_stop(self) -> None:
+        if self._stop_requested():
+            raise OperatorStop(
+                "stopped by the operator of the study or sweep",
+                hint="rerun the same command: each subject resumes where it stopped",
+            )
+
     def step(self, number: int, total: int, title: str) -> None:
+        self.check_stop()
         super().step(number, total, title)
         self.tell(f"calibrating: {title}")
 
     @contextmanager
     def trial_view(self, header: str) -> Iterator[SampleView | None]:
+        self.check_stop()
         self.tell(header)
         yield None
 
 
-def run_subject(task: SubjectTask, report: Report) -> str:
+def run_subject(task: SubjectTask, report: Report, stop_requested: StopRequested = _never) -> str:
     """Calibrate the task's virtual subject and run its schedule, resuming what its session file holds;
-    '' when done, else the error's one line (with its fix)."""
-    operator = _Reporting(task, report)
+    '' when done, else the error's one line (with its fix). ``stop_requested`` is asked before each
+    calibration step and each trial: once it says so, the task ends there ("stopped")."""
+    operator = _Reporting(task, report, stop_requested)
     operator.tell("starting")
     try:
+        operator.check_stop()
         protocol = load_protocol(Path(task.protocol_file))
         _share_calibration(task, protocol, operator)
         result = calibrate(task.path, task.subject, protocol, operator)
         run_schedule(result.session, protocol, operator)
+    except OperatorStop as exc:
+        operator.tell("stopped")
+        return exc.message
     except FesexoError as exc:
         operator.tell("failed")
         return exc.message + (f" — fix: {exc.hint}" if exc.hint else "")
@@ -267,15 +288,25 @@ def _distributed() -> Any:
         ) from exc
 
 
-def _dask_task(task: SubjectTask) -> str:
-    worker = _distributed().get_worker()
-    return run_subject(task, lambda r: worker.log_event(PROGRESS_TOPIC, dataclasses.asdict(r)))  # msgpack
+def _dask_task(task: SubjectTask, stop_event: str) -> str:
+    """A subject on a Dask worker: it reports on PROGRESS_TOPIC and stops between steps and trials once
+    the run's ``stop_event`` (a Dask Event on the scheduler) is set. A Dask task cannot be interrupted
+    from outside; this is how its client's Ctrl-C reaches it."""
+    distributed = _distributed()
+    worker, stop = distributed.get_worker(), distributed.Event(stop_event)
+
+    def report(r: TaskReport) -> None:
+        worker.log_event(PROGRESS_TOPIC, dataclasses.asdict(r))  # a dict: msgpack carries it
+
+    return run_subject(task, report, stop.is_set)
 
 
 class DaskExecutor:
     """The tasks on an existing Dask distributed cluster (``pip install "fesexo[cluster]"``): the
     scheduler at ``address`` (or a Client given), the sessions on storage the workers share. A task
-    whose worker dies is rerun on another by the scheduler (up to its allowed failures)."""
+    whose worker dies is rerun on another by the scheduler (up to its allowed failures). Interrupted
+    (Ctrl-C, SIGTERM), the queued tasks are dropped and the running ones stop at their next calibration
+    step or trial."""
 
     def __init__(self, address: str | Any) -> None:
         self.address = address
@@ -298,8 +329,10 @@ class DaskExecutor:
         inbox: queue.Queue[TaskReport] = queue.Queue()
         client.subscribe_topic(PROGRESS_TOPIC, lambda event: inbox.put(TaskReport(**event[1])))
         token = f"{os.getpid()}-{time.time_ns()}"
+        stop_event = f"fesexo-stop-{token}"
         futures = {
-            client.submit(_dask_task, t, key=f"fesexo-{t.label}-{token}", pure=False): t.label for t in tasks
+            client.submit(_dask_task, t, stop_event, key=f"fesexo-{t.label}-{token}", pure=False): t.label
+            for t in tasks
         }
         results: dict[str, str] = {}
         try:
@@ -316,10 +349,14 @@ class DaskExecutor:
                 _drain(inbox, report)
                 time.sleep(POLL_S)
             _drain(inbox, report)
-        except BaseException:
-            # queued subjects are dropped; a running Dask task cannot be interrupted: it finishes its
-            # subject on its simulated rig (its session stays whole either way)
-            client.cancel(list(futures))
+        except BaseException as exc:
+            # running tasks stop at their next step or trial (the event stays set on the scheduler for
+            # them: one name per interrupted run), queued ones are dropped
+            try:
+                distributed.Event(stop_event, client=client).set()
+                client.cancel(list(futures))
+            except Exception as cancel_exc:  # the scheduler is gone (the interruption is still raised)
+                exc.add_note(f"the cluster's running subjects could not be told to stop: {cancel_exc}")
             raise
         finally:
             client.unsubscribe_topic(PROGRESS_TOPIC)
