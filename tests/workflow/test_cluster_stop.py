@@ -11,12 +11,11 @@ import pytest
 
 from fesexo.protocol import Protocol
 from fesexo.session.store import STEPS, Session
-from fesexo.workflow.cohort import PROGRESS_TOPIC, DaskExecutor, SubjectTask, TaskReport
+from fesexo.workflow.cohort import PROGRESS_TOPIC, DaskExecutor, SubjectTask, TaskReport, run_subject
 from tests.quick import QUICK_SESSION
 
-pytestmark = pytest.mark.slow
 
-
+@pytest.mark.slow
 def test_ctrl_c_on_the_client_stops_a_running_subject_at_its_next_step_with_its_session_whole(
     protocol: Protocol, tmp_path: Path
 ) -> None:
@@ -60,8 +59,6 @@ def test_a_stop_requested_before_a_subject_starts_leaves_nothing_behind(
 ) -> None:
     """The check runs before the first step too: a task the cluster starts after the operator stopped
     writes no session file."""
-    from fesexo.workflow.cohort import run_subject
-
     quick = protocol.derive(QUICK_SESSION).save(tmp_path / "quick.toml")
     task = SubjectTask("V01", "V01", str(quick), str(tmp_path / "sessions"))
     states: list[str] = []
