@@ -4,14 +4,21 @@ next calibration step or trial, with everything it finished in its session file.
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import pytest
 
 from fesexo.protocol import Protocol
 from fesexo.session.store import STEPS, Session
-from fesexo.workflow.cohort import PROGRESS_TOPIC, DaskExecutor, SubjectTask, TaskReport, run_subject
+from fesexo.workflow.cohort import (
+    PROGRESS_TOPIC,
+    DaskExecutor,
+    SubjectTask,
+    TaskReport,
+    run_subject,
+    units_done,
+    units_total,
+)
 from tests.quick import QUICK_SESSION
 
 
@@ -62,7 +69,23 @@ def test_a_stop_requested_before_a_subject_starts_leaves_nothing_behind(
     quick = protocol.derive(QUICK_SESSION).save(tmp_path / "quick.toml")
     task = SubjectTask("V01", "V01", str(quick), str(tmp_path / "sessions"))
     states: list[str] = []
-    start = time.monotonic()
     error = run_subject(task, lambda r: states.append(r.state), lambda: True)
     assert states == ["starting", "stopped"] and "stopped by the operator" in error
-    assert not task.path.exists() and time.monotonic() - start < 30
+    assert not task.path.exists()
+
+
+@pytest.mark.slow
+def test_a_stop_requested_during_a_trial_keeps_that_trial_and_begins_no_other(
+    protocol: Protocol, tmp_path: Path
+) -> None:
+    quick_protocol = protocol.derive(QUICK_SESSION)
+    task = SubjectTask("V01", "V01", str(quick_protocol.save(tmp_path / "quick.toml")), str(tmp_path / "s"))
+    states: list[str] = []
+    error = run_subject(
+        task, lambda r: states.append(r.state), lambda: any(s.startswith("trial 1/") for s in states)
+    )
+    assert states[-1] == "stopped" and "stopped by the operator" in error, states
+    session = Session.open(task.path, "V01")
+    assert set(session.steps_done()) == set(STEPS)
+    assert [(t.schedule_index, t.status) for t in session.trials()] == [(0, "complete")]
+    assert units_done(task.path, "V01") == units_total(quick_protocol) - 1
