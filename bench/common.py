@@ -22,7 +22,7 @@ from rich.table import Table
 
 from fesexo import __version__
 from fesexo.protocol import Protocol, load_protocol
-from fesexo.session.store import STEPS, Session, session_path
+from fesexo.session.store import Session, session_path
 from fesexo.trial.runner import TrialData
 from fesexo.workflow.calibrate import calibrate
 from fesexo.workflow.operator import Unattended
@@ -54,7 +54,7 @@ def calibrated(protocol: Protocol, subject: str = SUBJECT) -> Path:
     path = session_path(WORK, subject)
     if path.exists():
         session = Session.open(path, subject)
-        fresh = session.protocol_sha256 == protocol.sha256 and set(session.steps_done()) >= set(STEPS)
+        fresh = session.protocol_sha256 == protocol.sha256 and not session.steps_missing()
         if fresh:
             return path
         path.unlink()

@@ -467,7 +467,7 @@ class Session:
                 hint="share a calibration only between protocols that differ in trial settings "
                 "(conditions, schedule, trajectory, controllers); calibrate this one itself",
             )
-        missing = [s for s in STEPS if s not in donor.steps_done()]
+        missing = donor.steps_missing()
         if missing:
             raise SessionError(
                 f"{donor.path} has no complete calibration to share (missing {', '.join(missing)})",
@@ -544,6 +544,11 @@ class Session:
     def steps_done(self) -> list[str]:
         with self._read() as f:
             return _steps_done(f)
+
+    def steps_missing(self) -> list[str]:
+        """The calibration steps (STEPS, in order) not done yet; empty when the calibration is complete."""
+        done = self.steps_done()
+        return [s for s in STEPS if s not in done]
 
     def calibration_source(self) -> tuple[str, str] | None:
         """Where this session's calibration was copied from (Session.create_with_calibration): the

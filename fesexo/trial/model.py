@@ -8,13 +8,13 @@ from fesexo.calibration.torque_map import TorqueMap
 from fesexo.dynamics import PlantParams, arm_inertia_kgm2
 from fesexo.errors import ConfigError
 from fesexo.protocol import Protocol
-from fesexo.session.store import STEPS, Session
+from fesexo.session.store import Session
 from fesexo.trial.runner import SubjectModel
 
 
 def load_subject_model(session: Session, protocol: Protocol) -> SubjectModel:
     """Gravity, recruitment curves and torque maps from the session; refuses an incomplete calibration."""
-    missing = [s for s in STEPS if s not in session.steps_done()]
+    missing = session.steps_missing()
     if missing:
         raise ConfigError(
             f"{session.subject_id} is not fully calibrated: missing {', '.join(missing)}",

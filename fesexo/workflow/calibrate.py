@@ -169,7 +169,7 @@ def _calibrate(
             except Exception as write_exc:
                 exc.add_note(f"the stop's safety events could not be saved: {write_exc}")
             raise
-    result.remaining = [s for s in STEPS if s not in session.steps_done()]
+    result.remaining = session.steps_missing()
     if result.remaining:
         operator.say("done", "good")
     else:

@@ -159,7 +159,7 @@ def _share_calibration(task: SubjectTask, protocol: Protocol, operator: _Reporti
     if not task.calibration_from or task.path.exists() or not donor_path.exists():
         return
     donor = Session.open(donor_path, task.subject)
-    if set(donor.steps_done()) >= set(STEPS):
+    if not donor.steps_missing():
         Session.create_with_calibration(task.path, protocol, donor)
         operator.tell("calibration shared")
 
