@@ -37,7 +37,7 @@ from bench.before_after import TARGETS as TRIAL_TARGETS
 from bench.common import run_one_trial, save, table
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
-from fesexo.hardware.sim.stimulator import PtyDevice
+from fesexo.hardware.sim.stimulator import SerialDevice
 from fesexo.loop import ControlLoop
 from fesexo.protocol import load_protocol
 from fesexo.session.store import session_path
@@ -86,7 +86,7 @@ def timing(split: Split) -> Iterator[None]:
     """Time the simulated rig's parts and the loop's laws of every rig built inside."""
     run = ControlLoop._run
     parts = [(SimulatedMotorNode, "_on_frame", "rig_s"), (Body, "step", "body_s"),
-             (PtyDevice, "serve_step", "stimulator_s")]  # fmt: skip
+             (SerialDevice, "serve_step", "stimulator_s")]  # fmt: skip
     originals = [getattr(cls, name) for cls, name, _ in parts]
 
     def timed_run(

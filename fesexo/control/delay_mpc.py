@@ -28,11 +28,11 @@ import casadi as ca
 import numpy as np
 
 from fesexo.control.mpc import (
-    FEASIBILITY_TOL,
     CostShift,
     MPCResult,
     VectorFunction,
     discretized_plant,
+    read_solution,
     solver_for,
 )
 from fesexo.dynamics import MuscleDynamics, PlantParams, activation_zoh
@@ -212,10 +212,7 @@ class DelayAwareMPC:
         predicted = out[3 + self._nz : 3 + self._nz + n]
         # the plan over the horizon: the FES torque it expects at the joint, and its exo torque
         self.plan_fes_nm, self.plan_exo_nm = predicted, out[3 + self._nz + n : 3 + self._nz + 2 * n]
-        success = bool(np.all(np.isfinite(out)) and violation <= FEASIBILITY_TOL)
-        if not np.all(np.isfinite(self._warm)):
-            self._warm = None
-        self._u_prev = np.nan_to_num(u0)
+        success, self._u_prev, self._warm = read_solution(out, u0, self._warm, violation)
         o = 5 + 2 * (n + 1)
         lands = [o + self.delays[0], o + n + self.delays[1]]
         tau_fes = float(w[lands[0]] * u0[1] + w[lands[1]] * u0[2])

@@ -13,7 +13,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -77,9 +77,9 @@ class TrialSetup:
         return self.condition.params
 
 
-@dataclass(frozen=True, slots=True)
-class Sample:
-    """One loop sample, as the controller sees it (SI)."""
+class Sample(NamedTuple):
+    """One loop sample, as the controller sees it (SI); a new one every period (a named tuple: it is
+    built 1000 times a second, five times faster than a frozen dataclass)."""
 
     k: int  # index into the reference arrays
     theta_rad: float

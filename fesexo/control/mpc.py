@@ -112,6 +112,17 @@ def solver_for(s: MPCSettings, problem: dict[str, Any]) -> ca.Function:
     return ca.qpsol("mpc", s.solver, problem, QP_SOLVERS[s.solver])
 
 
+def read_solution(
+    out: np.ndarray, u0: np.ndarray, warm: np.ndarray, violation: float
+) -> tuple[bool, np.ndarray, np.ndarray | None]:
+    """A solve's output vector, of which ``u0`` and ``warm`` are parts: (success, the inputs to
+    remember as the last ones, made finite, and the next solve's warm start, None if not finite).
+    One finiteness check for the usual case, a finite solution (np.nan_to_num costs 10 µs)."""
+    if np.isfinite(out).all():
+        return bool(violation <= FEASIBILITY_TOL), u0, warm
+    return False, np.nan_to_num(u0), (warm if np.isfinite(warm).all() else None)
+
+
 class VectorFunction:
     """A CasADi function of one vector to one vector, evaluated through its buffer (no DM built or
     converted per call: 70 µs less per MPC solve, the same numbers). Each call returns a new array."""
@@ -278,8 +289,5 @@ class LinearMPC:
         w[8 + 4 * n :] = 0.0 if self._warm is None else self._warm
         out = self._step(w)
         u0, self._warm, violation = out[0:_NU], out[_NU : _NU + self._nz], out[-1]
-        success = bool(np.all(np.isfinite(out)) and violation <= FEASIBILITY_TOL)
-        if not np.all(np.isfinite(self._warm)):
-            self._warm = None
-        self._u_prev = np.nan_to_num(u0)
+        success, self._u_prev, self._warm = read_solution(out, u0, self._warm, violation)
         return MPCResult(float(u0[0]), float(u0[1]), time.perf_counter() - start, success, cost_shift=shift)

@@ -52,7 +52,8 @@ def wire_pulse_width_us(device: StimulatorModel, pw_s: float) -> int:
 
 
 class SerialLink:
-    """A serial port opened by name, with waiting reads that wake as soon as bytes arrive."""
+    """A serial port opened by name or pyserial URL, with waiting reads that wake as soon as bytes
+    arrive."""
 
     def __init__(
         self, port: str, baudrate: int, parity: str, serial_port: serial.Serial | None = None
@@ -61,12 +62,14 @@ class SerialLink:
         self.baudrate = baudrate
         self.parity = parity
         self._port = serial_port
+        self._fd: int | None = -1  # the port's file descriptor, None if it has none, -1 not known yet
         self.tap: Callable[[bytes, bool], None] | None = None  # a wire trace: (bytes, to the device)
 
     def open(self, what: str) -> None:
         if self._port is None:
             try:
-                self._port = serial.Serial(
+                # a device path, or any URL pyserial knows (socket://, rfc2217://, a simulated line)
+                self._port = serial.serial_for_url(
                     self.port_name,
                     self.baudrate,
                     bytesize=serial.EIGHTBITS,
@@ -98,10 +101,22 @@ class SerialLink:
         """Bytes that have arrived, waiting up to timeout_s for the first one (no busy polling)."""
         port = self.port
         waiting = port.in_waiting
+        data = b""
         if not waiting and timeout_s > 0.0:
-            select.select([port.fileno()], [], [], timeout_s)
+            if self._fd == -1:
+                try:
+                    self._fd = port.fileno()
+                except (OSError, AttributeError):  # a URL's port (io.UnsupportedOperation is an OSError)
+                    self._fd = None
+            if self._fd is not None:
+                select.select([self._fd], [], [], timeout_s)
+            else:  # a port without a descriptor waits in its own read
+                port.timeout = timeout_s
+                data = bytes(port.read(1))
+                port.timeout = 0
             waiting = port.in_waiting
-        data = bytes(port.read(waiting)) if waiting else b""
+        if waiting:
+            data += bytes(port.read(waiting))
         if data and self.tap is not None:
             self.tap(data, False)
         return data
@@ -109,7 +124,7 @@ class SerialLink:
     def close(self) -> None:
         if self._port is not None:
             self._port.close()
-            self._port = None
+            self._port, self._fd = None, -1
 
 
 class SerialDriver:

@@ -24,7 +24,7 @@ from fesexo.hardware.connect import open_devices
 from fesexo.hardware.cubemars import MotorFault
 from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.hardware.sim.stimulator import PtyDevice, StimulationOutputs
+from fesexo.hardware.sim.stimulator import SerialDevice, StimulationOutputs
 from fesexo.hardware.stimulator import RehaStim2
 from fesexo.protocol import Protocol
 from fesexo.safety import Interrupted, Supervisor, supervise
@@ -362,7 +362,7 @@ def _trace(protocol: Protocol) -> list[float]:
         return out
 
 
-class _Recorder(PtyDevice):
+class _Recorder(SerialDevice):
     """A simulated serial device that keeps what it hears."""
 
     def __init__(self) -> None:

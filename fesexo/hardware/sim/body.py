@@ -94,6 +94,11 @@ class MuscleState:
         self._current_a = -1.0
         self._recruited = 0.0
         self.potentiation = 0.0  # fractional twitch potentiation (fes_variability)
+        self._potentiation = (
+            (variability.potentiation_max, variability.potentiation_rise_s, variability.potentiation_decay_s)
+            if variability is not None and variability.potentiation_max > 0.0
+            else None
+        )
 
     def recruitment(self, pw_s: float, current_a: float) -> float:
         if pw_s != self._pw_s or current_a != self._current_a:
@@ -103,22 +108,30 @@ class MuscleState:
 
     def step(self, pw_s: float, current_a: float, spread: float = 0.0) -> None:
         """One period; ``spread``: recruitment the antagonist's channel adds by current spread."""
-        recruited = self.recruitment(pw_s, current_a)
-        self.activation = self._activation.step(min(1.0, recruited + spread) if spread else recruited)
+        if pw_s != self._pw_s or current_a != self._current_a:
+            self._pw_s, self._current_a = pw_s, current_a
+            self._recruited = self.truth.recruitment(pw_s, current_a) if pw_s > 0 else 0.0
+        recruited = self._recruited
+        activation = self.activation = self._activation.step(
+            min(1.0, recruited + spread) if spread else recruited
+        )
+        act = 0.0 if activation < 0.0 else 1.0 if activation > 1.0 else activation  # clamped to [0, 1]
+        dt = self.dt_s
         if self._fatigue:
             fitness_min, fatigue_time_s, recovery_time_s = self._fatigue_constants
-            act = min(max(self.activation, 0.0), 1.0)
-            self.fitness += self.dt_s * (
-                (fitness_min - self.fitness) * act / fatigue_time_s
-                + (1.0 - self.fitness) * (1.0 - act) / recovery_time_s
+            fitness = self.fitness
+            self.fitness = fitness + dt * (
+                (fitness_min - fitness) * act / fatigue_time_s
+                + (1.0 - fitness) * (1.0 - act) / recovery_time_s
             )
         if self._noise_std > 0.0:
             self._noise += -self._noise * self._noise_decay + self._noise_gain * self._normals()
-        v = self._variability
-        if v is not None and v.potentiation_max > 0.0:
-            target = v.potentiation_max * min(max(self.activation, 0.0), 1.0)
-            time_s = v.potentiation_rise_s if target > self.potentiation else v.potentiation_decay_s
-            self.potentiation += self.dt_s * (target - self.potentiation) / time_s
+        if self._potentiation is not None:
+            potentiation_max, rise_s, decay_s = self._potentiation
+            target = potentiation_max * act
+            potentiation = self.potentiation
+            time_s = rise_s if target > potentiation else decay_s
+            self.potentiation = potentiation + dt * (target - potentiation) / time_s
 
     @property
     def torque_scale(self) -> float:
@@ -204,6 +217,7 @@ class Body:
             )
             for name, truth in subject.muscles.items()
         }
+        self._biceps, self._triceps = self.muscles["biceps"], self.muscles["triceps"]
         self.time_s = 0.0
         self.theta_rad = subject.theta_rest_rad if theta0_rad is None else theta0_rad  # the forearm
         self.theta_dot_rad_s = 0.0
@@ -213,6 +227,7 @@ class Body:
         self.gap_rad = 0.0  # transmission: the rotor's position in the backlash, relative to the link
         self._gap_rate_rad_s = 0.0
         self.stuck = False  # transmission: the link is held by static friction this period
+        self._encoder_resolution_rad = subject.exo.encoder_resolution_rad
         self._velocity_window: deque[float] = deque(
             [self._encoder_reading_rad()] * ((self._drive.velocity_window_steps + 1) if self._drive else 1)
         )
@@ -225,8 +240,8 @@ class Body:
 
     def _encoder_reading_rad(self) -> float:
         """The encoder's angle as it reads it: quantized to its resolution."""
-        q = self.subject.exo.encoder_resolution_rad
-        return round(self.encoder_theta_rad / q) * q
+        q = self._encoder_resolution_rad
+        return round((self.link_theta_rad + self.gap_rad) / q) * q
 
     @property
     def encoder_theta_dot_rad_s(self) -> float:
@@ -259,7 +274,7 @@ class Body:
         self.tau_exo_nm = tau
         if self._drive is not None:
             tau = self._drive.delivered_nm(tau, self.encoder_theta_rad)
-        bi, tri = self.muscles["biceps"], self.muscles["triceps"]
+        bi, tri = self._biceps, self._triceps
         if self._spread is None:
             bi.step(pw_biceps_s, current_biceps_a)
             tri.step(pw_triceps_s, current_triceps_a)
@@ -383,7 +398,7 @@ class Body:
         self.theta_dot_rad_s = v + dt / 6.0 * (dv1 + 2.0 * dv2 + 2.0 * dv3 + dv4)
         if self._transmission is not None:
             net = tau_motor_nm - (k * (q - a) + c * (w - v))
-            if link.stops is not None:
+            if link.stops is not None and not lo <= q <= hi:  # inside the stops their torque is exactly 0
                 net += stop_torque(q, 0.0, link.stops)
             self.stuck = self._sticks(w, new_w, net)
             if self.stuck:

@@ -30,7 +30,8 @@ from fesexo.hardware.exo_can import UDP_MULTICAST, bus_config
 from fesexo.hardware.joint import JointZero
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
-from fesexo.hardware.sim.stimulator import PtyDevice, SimulatedRehaStim2, SimulatedUECU, StimulationOutputs
+from fesexo.hardware.sim.serial_line import InProcessLine, PtyLine
+from fesexo.hardware.sim.stimulator import SerialDevice, SimulatedRehaStim2, SimulatedUECU, StimulationOutputs
 from fesexo.hardware.sim.subject import VirtualSubject, subject_seed, virtual_subject
 from fesexo.hardware.sim.wire import INTERFACE as SIM_INTERFACE
 from fesexo.hardware.sim.wire import register_channel, unregister_channel
@@ -116,9 +117,13 @@ class SimulatedRig:
         )
         if hold_released_at_reference:
             self.motor.held_at_rad = exo.reference_posture_rad
-        self.stimulator: PtyDevice
+        # lockstep in one process: the stimulator's line inside the process, as the drive's CAN wire is
+        # (a pty's kernel hand-offs cost a lockstep trial up to a third of its wall time); else a pty,
+        # which another process can open and which carries bytes as a serial port on the wall clock
+        line = InProcessLine() if clock == "lockstep" and shared_can is None else PtyLine()
+        self.stimulator: SerialDevice
         if protocol.rig.stimulator.kind == "uecu":
-            self.stimulator = SimulatedUECU(self.outputs, self.now, self.lock)
+            self.stimulator = SimulatedUECU(self.outputs, self.now, self.lock, line)
         else:
             self.stimulator = SimulatedRehaStim2(
                 self.outputs,
@@ -126,6 +131,7 @@ class SimulatedRig:
                 self.lock,
                 pulse_period_s=1.0 / protocol.stimulation.frequency_hz,
                 command_latency=self._command_latency(protocol, subject_id),
+                line=line,
             )
         # The drive's frames also serve the stimulator's input (the host sends its updates just before
         # a motor command): an update acts from that command's period on, in lockstep every run alike,

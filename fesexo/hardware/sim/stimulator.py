@@ -1,6 +1,7 @@
-"""Simulated stimulators on pty pairs, stimulating the simulated body: RehaStim 2 and UECU.
+"""Simulated stimulators on serial lines, stimulating the simulated body: RehaStim 2 and UECU.
 
-The driver opens the pty's slave path like any serial port. The device sends Init every 500 ms
+The driver opens the line's port like any serial port (a pty's slave path, or on a lockstep rig an
+in-process line's URL: fesexo.hardware.sim.serial_line). The device sends Init every 500 ms
 until acknowledged, runs channel-list mode, enforces the real device's limits (pw 0 or
 20–500 µs, a pulse width of 1–19 µs delivered as 20 µs as ScienceMode2's protocol description
 says; current 0–126 mA in 2 mA steps), acknowledges every command, reports stimulation errors,
@@ -11,15 +12,9 @@ changes beyond the channel limits, and halts on command.
 
 from __future__ import annotations
 
-import array
-import fcntl
 import math
-import os
-import select
-import termios
 import threading
 import time
-import tty
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +23,7 @@ from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ProtocolError
 from fesexo.hardware import sciencemode2 as sm
 from fesexo.hardware import uecu
+from fesexo.hardware.sim.serial_line import InProcessLine, PtyLine
 
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
@@ -128,43 +124,26 @@ class StimulatorFaults:
     garble_next: int = 0  # corrupt the CRC of this many outgoing frames
 
 
-def open_pty() -> tuple[int, str]:
-    """A raw pty pair: (master fd for the device, slave path for the driver)."""
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    tty.setraw(master)
-    path = os.ttyname(slave)
-    os.close(slave)
-    return master, path
-
-
-LINE_RESET_S = 0.2  # how often the device restores its pty's line settings (see PtyDevice)
-
-
-class PtyDevice:
-    """A simulated serial device on the master side of a raw pty, served by its own thread while
-    the host waits for it, and by the rig at each motor frame while the host commands the rig."""
+class SerialDevice:
+    """A simulated serial device on its end of a line (a pty by default; see serial_line), served by its
+    own thread while the host waits for it, and by the rig at each motor frame while the host commands
+    the rig. ``port`` is what the host's driver opens."""
 
     name = "device"
 
-    def __init__(self, outputs: StimulationOutputs, clock: Callable[[], float], lock: threading.Lock) -> None:
+    def __init__(
+        self,
+        outputs: StimulationOutputs,
+        clock: Callable[[], float],
+        lock: threading.Lock,
+        line: PtyLine | InProcessLine | None = None,
+    ) -> None:
         self.outputs = outputs
         self.clock = clock
         self.lock = lock
         self.faults = StimulatorFaults()
-        self.master_fd, self.port = open_pty()
-        os.set_blocking(self.master_fd, False)  # read only under the lock, by whichever thread serves
-        self._arrived = array.array("i", [0])  # FIONREAD's answer
-        self._readable = select.poll()
-        self._readable.register(self.master_fd, select.POLLIN)
-        self._slave_keepalive = os.open(
-            self.port, os.O_RDWR | os.O_NOCTTY
-        )  # keeps the pty up between clients
-        # A pty keeps the line settings its last client left, and Linux then refuses the next 8E1
-        # client's tcsetattr (EINVAL: pyserial cannot open it a second time). The device puts its
-        # own raw settings back every LINE_RESET_S; data through a pty does not depend on them.
-        self._line_settings = termios.tcgetattr(self._slave_keepalive)
-        self._line_reset_at = 0.0
+        self.line = line if line is not None else PtyLine()
+        self.port = self.line.port
         self.frames_rejected = 0
         self.frames_overrun = 0
         self.received: list[object] | None = None  # a wire tap: set to a list to keep every host message
@@ -178,17 +157,13 @@ class PtyDevice:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
-        os.close(self._slave_keepalive)
-        os.close(self.master_fd)
+        if self._thread.ident is not None:  # started
+            self._thread.join(timeout=2.0)
+        self.line.close()
 
     def write(self, frame: bytes) -> None:
         """To the host; a host that has stopped reading loses what its line cannot hold (an overrun)."""
-        try:
-            written = os.write(self.master_fd, frame)
-        except BlockingIOError:
-            written = 0
-        if written < len(frame):
+        if self.line.write(frame) < len(frame):
             self.frames_overrun += 1
 
     def host_kept_alive(self) -> None:
@@ -206,22 +181,14 @@ class PtyDevice:
         once the port is closed.
 
         The device's thread calls this when bytes arrive and every few milliseconds; the rig calls it
-        at each motor frame. A pty read waits for bytes still in the kernel's hands, so an update the
-        host wrote before its motor command acts from that command's period on, every run alike."""
+        at each motor frame. The line's read has every byte the host wrote before (a pty's waits for
+        those still in the kernel's hands), so an update the host wrote before its motor command acts
+        from that command's period on, every run alike."""
         self.poll()
-        # poll(0) answers as a read would (it too waits for bytes in flight) and costs a third of a
-        # read that finds nothing
-        while self._readable.poll(0):
-            try:
-                data = os.read(self.master_fd, 4096)
-            except BlockingIOError:
-                return True
-            except OSError:
-                return False
-            if not data:
-                return False
+        data = self.line.read()
+        if data:
             self.on_bytes(data)
-        return True
+        return not self.line.closed
 
     def serve_step(self) -> None:
         """The rig's call at each motor frame (caller holds the lock): serve, and note the time.
@@ -230,11 +197,9 @@ class PtyDevice:
         has would wait for the kernel to pass on bytes still in flight, inside the host's 1 kHz
         period (misses gathered at FES updates); they are served at a later frame instead."""
         self._stepped_at = time.monotonic()
-        if not self.lockstep:
-            fcntl.ioctl(self.master_fd, termios.FIONREAD, self._arrived)
-            if not self._arrived[0]:
-                self.poll()
-                return
+        if not self.lockstep and not self.line.arrived():
+            self.poll()
+            return
         self.serve()
 
     def connected(self) -> bool:
@@ -253,17 +218,14 @@ class PtyDevice:
                 # protocol's ack timeout (0.1 s): the thread keeps its 5 ms round there.
                 self._stop.wait(LOCKSTEP_IDLE_S)
                 continue
-            select.select([self.master_fd], [], [], SERVE_PERIOD_S)
+            self.line.wait(SERVE_PERIOD_S)
             with self.lock:
                 if not self.serve():
                     return
-            if time.monotonic() - self._line_reset_at > LINE_RESET_S:
-                self._line_reset_at = time.monotonic()
-                if termios.tcgetattr(self._slave_keepalive) != self._line_settings:
-                    termios.tcsetattr(self._slave_keepalive, termios.TCSANOW, self._line_settings)
+            self.line.maintain()
 
 
-class SimulatedRehaStim2(PtyDevice):
+class SimulatedRehaStim2(SerialDevice):
     """The far side of the serial line: a RehaStim 2 in ScienceMode 2."""
 
     name = "rehastim2"
@@ -275,8 +237,9 @@ class SimulatedRehaStim2(PtyDevice):
         lock: threading.Lock,
         pulse_period_s: float = 0.025,
         command_latency: Callable[[], float] | None = None,
+        line: PtyLine | InProcessLine | None = None,
     ) -> None:
-        super().__init__(outputs, clock, lock)
+        super().__init__(outputs, clock, lock, line)
         self.pulse_period_s = pulse_period_s
         # from a stimulation command's arrival to its execution (None: at once, the ideal device)
         self.command_latency = command_latency
@@ -449,13 +412,19 @@ UECU = STIMULATOR_MODELS["uecu"]
 UECU_OK, UECU_REFUSED, UECU_UNKNOWN = 0, 1, 2
 
 
-class SimulatedUECU(PtyDevice):
+class SimulatedUECU(SerialDevice):
     """The far side of the serial line: a Case Western UECU running one schedule of events."""
 
     name = "uecu"
 
-    def __init__(self, outputs: StimulationOutputs, clock: Callable[[], float], lock: threading.Lock) -> None:
-        super().__init__(outputs, clock, lock)
+    def __init__(
+        self,
+        outputs: StimulationOutputs,
+        clock: Callable[[], float],
+        lock: threading.Lock,
+        line: PtyLine | InProcessLine | None = None,
+    ) -> None:
+        super().__init__(outputs, clock, lock, line)
         self._buf = bytearray()
         self.channel_limits: dict[int, tuple[int, int]] = {}  # wire channel -> (amp mA, pw µs)
         self.schedules: dict[int, int] = {}  # id -> period ms
