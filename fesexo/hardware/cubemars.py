@@ -133,7 +133,7 @@ class MitCodec:
         head, kd_low = self._torque_only_head
         return head + bytes((kd_low | (t >> 8), t & 0xFF))
 
-    def decode_command(self, data: bytes) -> MotorCommand | Special:
+    def decode_command(self, data: bytes | bytearray) -> MotorCommand | Special:
         """A frame the drive receives: a special frame or a set-point."""
         if len(data) != 8:
             raise ProtocolError(f"MIT command frame must have 8 data bytes, got {len(data)}")

@@ -26,7 +26,7 @@ from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply, Speci
 from fesexo.hardware.joint import JointZero
 from fesexo.hardware.sim.body import Body, SensorReading
 from fesexo.hardware.sim.stimulator import StimulationOutputs
-from fesexo.hardware.sim.wire import SimulatedCanBus
+from fesexo.hardware.sim.wire import SimulatedCanBus, data_frame
 
 COMMAND_TIMEOUT_S = 0.1
 HOST_ID = 0
@@ -135,18 +135,19 @@ class SimulatedMotorNode:
         self.body.step(self.mount.joint_torque_nm(self.motor_torque_nm()), bi[0], tri[0], bi[1], tri[1])
 
     def _reply(self) -> None:
-        if self.faults.drop_replies > 0:
-            self.faults.drop_replies -= 1
+        faults = self.faults
+        if faults.drop_replies > 0:
+            faults.drop_replies -= 1
             return
         reading = self.body.sense()
-        if self.faults.freeze and self._frozen is not None:
+        if faults.freeze and self._frozen is not None:
             reading = self._frozen
         self._frozen = reading
-        if self.faults.jump_rad:
+        if faults.jump_rad:
             reading = SensorReading(
-                reading.theta_rad + self.faults.jump_rad, reading.theta_dot_rad_s, reading.tau_exo_nm
+                reading.theta_rad + faults.jump_rad, reading.theta_dot_rad_s, reading.tau_exo_nm
             )
-            self.faults.jump_rad = 0.0
+            faults.jump_rad = 0.0
         mount = self.mount  # the body's joint readings, as the drive's shaft sees them
         reply = MotorReply(
             self.motor_id,
@@ -154,11 +155,11 @@ class SimulatedMotorNode:
             mount.drive_velocity_rad_s(reading.theta_dot_rad_s),
             mount.drive_torque_nm(reading.tau_exo_nm),
             30,
-            self.faults.error_code,
+            faults.error_code,
         )
-        msg = can.Message(arbitration_id=HOST_ID, data=self.codec.encode_reply(reply), is_extended_id=False)
-        if self.faults.delay_s > 0.0:
-            threading.Timer(self.faults.delay_s, self._send_late, (msg,)).start()
+        msg = data_frame(HOST_ID, self.codec.encode_reply(reply))
+        if faults.delay_s > 0.0:
+            threading.Timer(faults.delay_s, self._send_late, (msg,)).start()
         else:
             self._bus.send(msg)
 
@@ -175,7 +176,7 @@ class SimulatedMotorNode:
             if self.serve_stimulator is not None:
                 self.serve_stimulator()  # what the host sent it before this command acts from now on
             try:
-                frame = self.codec.decode_command(bytes(msg.data))
+                frame = self.codec.decode_command(msg.data)
             except ProtocolError:
                 self.frames_rejected += 1
                 return
