@@ -40,6 +40,7 @@ class Serial(SerialBase):  # type: ignore[misc]  # pyserial has no type hints
     def close(self) -> None:
         self.is_open = False
         self._line = None
+        super().close()
 
     def _reconfigure_port(self) -> None:
         """Baud rate, parity and the rest: nothing to set on an in-process line."""

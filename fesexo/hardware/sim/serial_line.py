@@ -159,6 +159,9 @@ class InProcessLine:
         _lines.pop(self.name, None)
 
 
+SerialLine = PtyLine | InProcessLine  # a simulated device's end of its serial line
+
+
 def find_line(name: str) -> InProcessLine | None:
     """The open in-process line of that name, if there is one."""
     line = _lines.get(name)

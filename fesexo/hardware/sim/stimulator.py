@@ -23,7 +23,7 @@ from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ProtocolError
 from fesexo.hardware import sciencemode2 as sm
 from fesexo.hardware import uecu
-from fesexo.hardware.sim.serial_line import InProcessLine, PtyLine
+from fesexo.hardware.sim.serial_line import PtyLine, SerialLine
 
 WATCHDOG_S = 1.2
 INIT_PERIOD_S = 0.5
@@ -136,7 +136,7 @@ class SerialDevice:
         outputs: StimulationOutputs,
         clock: Callable[[], float],
         lock: threading.Lock,
-        line: PtyLine | InProcessLine | None = None,
+        line: SerialLine | None = None,
     ) -> None:
         self.outputs = outputs
         self.clock = clock
@@ -237,7 +237,7 @@ class SimulatedRehaStim2(SerialDevice):
         lock: threading.Lock,
         pulse_period_s: float = 0.025,
         command_latency: Callable[[], float] | None = None,
-        line: PtyLine | InProcessLine | None = None,
+        line: SerialLine | None = None,
     ) -> None:
         super().__init__(outputs, clock, lock, line)
         self.pulse_period_s = pulse_period_s
@@ -422,7 +422,7 @@ class SimulatedUECU(SerialDevice):
         outputs: StimulationOutputs,
         clock: Callable[[], float],
         lock: threading.Lock,
-        line: PtyLine | InProcessLine | None = None,
+        line: SerialLine | None = None,
     ) -> None:
         super().__init__(outputs, clock, lock, line)
         self._buf = bytearray()
