@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 import serial
@@ -57,30 +59,34 @@ def test_bytes_cross_an_in_process_line_whole_and_in_order_both_ways(
         line.close()
 
 
-def test_a_lockstep_device_on_an_in_process_line_hears_every_byte_written_before_a_motor_frame() -> None:
-    line = InProcessLine()
-    device = _Recorder(line)
-    device.lockstep = True
-    device.start()
-    link = SerialLink(line.port, 460800, serial.PARITY_EVEN)
+@contextmanager
+def _driver_on_a_line(lockstep: bool) -> Iterator[tuple[_Recorder, SerialLink]]:
+    """A recording device on an in-process line (its thread started on a lockstep rig) and a host's
+    serial link opened on it by URL, as the stimulator drivers open theirs."""
+    device = _Recorder(InProcessLine())
+    device.lockstep = lockstep
+    if lockstep:
+        device.start()
+    link = SerialLink(device.port, 460800, serial.PARITY_EVEN)
     link.open("test device")
     try:
-        for i in range(300):
-            link.write(bytes([i % 251]) * 3)
-            with device.lock:
-                device.serve_step()
-            assert len(device.heard) == 3 * (i + 1), i
+        yield device, link
     finally:
         link.close()
         device.stop()
 
 
+def test_a_lockstep_device_on_an_in_process_line_hears_every_byte_written_before_a_motor_frame() -> None:
+    with _driver_on_a_line(lockstep=True) as (device, link):
+        for i in range(300):
+            link.write(bytes([i % 251]) * 3)
+            with device.lock:
+                device.serve_step()
+            assert len(device.heard) == 3 * (i + 1), i
+
+
 def test_a_waiting_read_wakes_when_the_device_answers_and_gives_up_at_its_timeout() -> None:
-    line = InProcessLine()
-    device = _Recorder(line)
-    link = SerialLink(line.port, 460800, serial.PARITY_EVEN)
-    link.open("test device")
-    try:
+    with _driver_on_a_line(lockstep=False) as (device, link):
         start = time.monotonic()
         assert link.read(0.05) == b""
         assert time.monotonic() - start >= 0.045
@@ -88,9 +94,6 @@ def test_a_waiting_read_wakes_when_the_device_answers_and_gives_up_at_its_timeou
         start = time.monotonic()
         assert link.read(2.0) == b"\x01\x02\x03"
         assert time.monotonic() - start < 1.0
-    finally:
-        link.close()
-        device.stop()
 
 
 def test_a_host_that_stops_reading_loses_what_the_line_cannot_hold_and_the_device_counts_it() -> None:
