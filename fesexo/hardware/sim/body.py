@@ -108,10 +108,7 @@ class MuscleState:
 
     def step(self, pw_s: float, current_a: float, spread: float = 0.0) -> None:
         """One period; ``spread``: recruitment the antagonist's channel adds by current spread."""
-        if pw_s != self._pw_s or current_a != self._current_a:
-            self._pw_s, self._current_a = pw_s, current_a
-            self._recruited = self.truth.recruitment(pw_s, current_a) if pw_s > 0 else 0.0
-        recruited = self._recruited
+        recruited = self.recruitment(pw_s, current_a)
         activation = self.activation = self._activation.step(
             min(1.0, recruited + spread) if spread else recruited
         )
