@@ -6,8 +6,10 @@ protocol's threshold late; each is attributed to what that period did besides th
 command: an FES update, an MPC request/result, or nothing of fesexo's own (host scheduling).
 Target: p99 lateness ≤ 0.2 ms and no miss over 1 ms caused by fesexo itself. A first row runs
 a bare 1 kHz sleep loop of the same length in the same process, under the same scheduling as
-the control loop (SCHED_FIFO where allowed): the host's own misses, which no code of fesexo's
-can remove (a shared VM without an RT kernel or an isolated core).
+the control loop (SCHED_FIFO and the CPU wake-up latency request where allowed): the host's own
+misses, which no code of fesexo's can remove (a shared VM without an RT kernel or an isolated
+core). The bare loop also runs without the CPU latency request, alternating with it over three
+rounds in the one run: what the request buys on this host.
 
     python bench/realtime_loop.py
 """
@@ -16,16 +18,22 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import fesexo.loop
 from bench.common import percentiles_ms, run_one_trial, save, table
 from fesexo.errors import FesexoError
 from fesexo.loop import realtime_scheduling
 from fesexo.protocol import load_protocol
+from fesexo.trial.runner import TrialData
+
+ROUNDS = 3  # of the bare loop with and without the CPU latency request, alternating
 
 
 def bare_loop_lateness_s(samples: int, period_s: float, threshold_s: float) -> np.ndarray:
@@ -44,6 +52,29 @@ def bare_loop_lateness_s(samples: int, period_s: float, threshold_s: float) -> n
     return late
 
 
+@contextmanager
+def no_cpu_latency_request() -> Iterator[None]:
+    """realtime_scheduling without its PM QoS request (as on a system that has none)."""
+    device = fesexo.loop.PM_QOS_CPU_LATENCY_DEVICE
+    fesexo.loop.PM_QOS_CPU_LATENCY_DEVICE = "/nonexistent/cpu_dma_latency"
+    try:
+        yield
+    finally:
+        fesexo.loop.PM_QOS_CPU_LATENCY_DEVICE = device
+
+
+def host_row(late: np.ndarray, threshold_s: float) -> dict[str, object]:
+    misses = int((late > threshold_s).sum())
+    return {
+        "status": "complete",
+        "samples": int(late.size),
+        "lateness": percentiles_ms(late),
+        "misses": misses,
+        "misses_by_cause": {"fes update": 0, "mpc request": 0, "other": misses},
+        "worst_miss_ms": float(late.max() * 1e3),
+    }
+
+
 def main() -> dict[str, object]:
     protocol = load_protocol()
     c = protocol.control
@@ -51,23 +82,28 @@ def main() -> dict[str, object]:
     fes_every = round(c.fes_update_period_s / c.loop_period_s)
     mpc_every = round(c.mpc.sample_time_s / c.loop_period_s)
     results: dict[str, dict[str, object]] = {}
-    with realtime_scheduling() as scheduling:
-        host = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
-    results["host (bare loop)"] = {
-        "status": "complete",
-        "samples": int(host.size),
-        "lateness": percentiles_ms(host),
-        "misses": int((host > threshold_s).sum()),
-        "misses_by_cause": {"fes update": 0, "mpc request": 0, "other": int((host > threshold_s).sum())},
-        "worst_miss_ms": float(host.max() * 1e3),
-    }
+    scheduling = "not run"
+    for r in range(1, ROUNDS + 1):
+        with no_cpu_latency_request(), realtime_scheduling():
+            without = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
+        with realtime_scheduling() as held:
+            host = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
+        scheduling = held
+        results[f"host, no CPU latency request ({r})"] = host_row(without, threshold_s)
+        results[f"host (bare loop) ({r})"] = host_row(host, threshold_s)
     for condition in protocol.schedule.conditions:
         try:
             data = run_one_trial(protocol, condition, realtime=True)
             status = "complete"
         except FesexoError as exc:
-            data = exc.trial  # type: ignore[attr-defined]
             status = f"stopped: {exc.message}"
+            data: TrialData | None = getattr(exc, "trial", None)  # none if it stopped before the trial
+            if data is None:
+                results[condition] = {"status": status + " (before the trial)", "samples": 0,
+                                      "lateness": percentiles_ms(np.zeros(0)), "misses": 0,
+                                      "misses_by_cause": {"fes update": 0, "mpc request": 0, "other": 0},
+                                      "worst_miss_ms": float("nan")}  # fmt: skip
+                continue
         late = data.late
         k = np.nonzero(late > threshold_s)[0]
         declared = protocol.conditions[condition]

@@ -4,13 +4,15 @@ Used by calibration procedures and trials alike. Lockstep rigs run it as fast as
 allows; wall-clock rigs are paced to the period, and lateness beyond the protocol's threshold
 counts as a deadline miss for the supervisor. A paced loop runs its thread under SCHED_FIFO
 where the system allows it (Linux, root or CAP_SYS_NICE), so other processes cannot preempt it
-mid-period. Samples go to preallocated arrays: no disk I/O.
+mid-period, and holds a CPU wake-up latency request of 0 µs (Linux PM QoS), so no CPU sleeps
+deeper than it can wake within a period. Samples go to preallocated arrays: no disk I/O.
 """
 
 from __future__ import annotations
 
 import gc
 import os
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -30,6 +32,11 @@ IdleWork = Callable[[float, JointState], None]
 # interrupt threads (50 on a PREEMPT_RT kernel), which the drivers' I/O depends on
 REALTIME_PRIORITY = 40
 REALTIME_SWITCH_INTERVAL_S = 0.0002  # the GIL switch interval while a paced loop runs
+# Linux PM QoS CPU latency: while a process holds this device open with a value written, no CPU
+# enters an idle state whose exit latency exceeds it (kernel Documentation/power/pm_qos_interface.rst,
+# "From user space"; cyclictest holds 0 µs the same way while it measures)
+PM_QOS_CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+CPU_WAKEUP_LATENCY_US = 0  # the request: idle CPUs poll, a wake-up costs no exit from a halt
 
 
 @contextmanager
@@ -40,15 +47,38 @@ def realtime_scheduling(priority: int = REALTIME_PRIORITY) -> Iterator[str]:
     CPython's default 5 ms (on the hardware path a progress bar alone made the loop miss deadlines).
 
     On a shared 2-core VM this halved the deadline misses of real-time trials and took their p99
-    lateness to zero (bench/README.md). Without the permission the loop runs as before, and the
-    description says how to grant it."""
+    lateness to zero (bench/README.md). And the CPU wake-up latency request (_cpu_latency): on a VM
+    an idle vCPU halts, and waking it (the loop's timer, a device's reply) waits for the hypervisor
+    (bench/README.md: a bare loop's misses fell from 65–110 to 6–26 per 5 s). Without a permission
+    the loop runs without that part, and the description says how to grant it."""
     switch = sys.getswitchinterval()
     sys.setswitchinterval(min(switch, REALTIME_SWITCH_INTERVAL_S))
     try:
-        with _fifo(priority) as scheduling:
-            yield scheduling
+        with _fifo(priority) as scheduling, _cpu_latency(CPU_WAKEUP_LATENCY_US) as latency:
+            yield f"{scheduling}; {latency}"
     finally:
         sys.setswitchinterval(switch)
+
+
+@contextmanager
+def _cpu_latency(request_us: int) -> Iterator[str]:
+    """A PM QoS CPU latency request held while inside, where the system allows it; yields what holds."""
+    try:
+        fd = os.open(PM_QOS_CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except FileNotFoundError:  # not Linux, or a kernel without PM QoS
+        yield "CPU idle states as the system sets them (no PM QoS on this system)"
+        return
+    except PermissionError:
+        yield (
+            f"CPU idle states as the system sets them (a CPU latency request not permitted: run as "
+            f"root, or let the operator's group write {PM_QOS_CPU_LATENCY_DEVICE} with a udev rule)"
+        )
+        return
+    try:
+        os.write(fd, struct.pack("=i", request_us))  # the device takes a native s32
+        yield f"CPU wake-up latency held at {request_us} µs"
+    finally:
+        os.close(fd)  # closing the device drops the request
 
 
 @contextmanager

@@ -25,7 +25,7 @@ from fesexo.devices import STIMULATOR_MODELS
 from fesexo.hardware.connect import Wiring
 from fesexo.hardware.exo_can import bus_config
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.loop import REALTIME_PRIORITY, realtime_scheduling
+from fesexo.loop import REALTIME_PRIORITY, freeze_interpreter, realtime_scheduling
 from fesexo.protocol import load_protocol
 from fesexo.signals import SIGNALS_RECEIVED, lost_signal
 from fesexo.workflow.rig import connected_rig
@@ -187,6 +187,9 @@ def serve(
             hold_released_at_reference=True,
         ) as rig,
     ):
+        # what start-up built is kept out of every collection before a host connects: a full pass
+        # over it stalls the drive's replies for 0.1–0.3 s, longer than a host waits for one
+        freeze_interpreter()
         info, exo = rig.describe(), protocol.rig.exo
         bus = bus_config(info["can_interface"], info["can_channel"])
         viewer_args = f"-i {bus['interface']} -c {bus['channel']}" + (
