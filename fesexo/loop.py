@@ -62,16 +62,20 @@ def realtime_scheduling(priority: int = REALTIME_PRIORITY) -> Iterator[str]:
 
 @contextmanager
 def _cpu_latency(request_us: int) -> Iterator[str]:
-    """A PM QoS CPU latency request held while inside, where the system allows it; yields what holds."""
+    """A PM QoS CPU latency request held while inside, where the system allows it; yields what holds.
+    (It yields outside its except clauses: an exception of the loop's must not carry this one.)"""
     try:
         fd = os.open(PM_QOS_CPU_LATENCY_DEVICE, os.O_WRONLY)
     except FileNotFoundError:  # not Linux, or a kernel without PM QoS
-        yield "CPU idle states as the system sets them (no PM QoS on this system)"
-        return
+        fd, refused = -1, False
     except PermissionError:
+        fd, refused = -1, True
+    if fd < 0:
         yield (
             f"CPU idle states as the system sets them (a CPU latency request not permitted: run as "
             f"root, or let the operator's group write {PM_QOS_CPU_LATENCY_DEVICE} with a udev rule)"
+            if refused
+            else "CPU idle states as the system sets them (no PM QoS on this system)"
         )
         return
     try:

@@ -114,3 +114,12 @@ def test_without_permission_for_a_cpu_latency_request_the_loop_runs_and_says_how
     rec = paced_loop.run(0.03, lambda _t, _st: 0.0)
     assert len(rec.t) == 30
     assert "udev rule" in paced_loop.scheduling and "not permitted" in paced_loop.scheduling
+
+
+def test_on_a_system_without_pm_qos_the_loop_runs_and_says_so(
+    paced_loop: ControlLoop, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(fesexo.loop, "PM_QOS_CPU_LATENCY_DEVICE", str(tmp_path / "absent"))
+    rec = paced_loop.run(0.03, lambda _t, _st: 0.0)
+    assert len(rec.t) == 30
+    assert "no PM QoS on this system" in paced_loop.scheduling
