@@ -7,6 +7,7 @@ caller always gets a fresh joint state or a DeviceError.
 
 from __future__ import annotations
 
+import socket
 import time
 from typing import Any, NamedTuple
 
@@ -34,6 +35,33 @@ def bus_config(interface: str, channel: str) -> dict[str, Any]:
             )
         return {"interface": interface, "channel": group, "port": int(port)}
     return {"interface": interface, "channel": channel}
+
+
+def open_bus(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
+    """python-can's Bus on an interface and channel (``kwargs`` passed on). A udp_multicast wire (an
+    IPv4 group) is this host's: fesexo uses it between processes of one host (`fesexo rig serve` and
+    its host), so its frames go out on the loopback interface, not the network's. There they are
+    not sent onto the lab's network, and they do not wait on a network device (on a VM's virtual NIC
+    a multicast round trip between two processes stalled for 2–100 ms every 100 ms; on loopback
+    none did). python-can's tools on the group (can.viewer, can.logger) still see every frame:
+    Linux hands a group's packets to every socket bound to its port (IP_MULTICAST_ALL)."""
+    bus = can.Bus(**(config := bus_config(interface, channel)), **kwargs)
+    if interface == UDP_MULTICAST and ":" not in config["channel"]:  # IPv4 (python-can checked the group)
+        try:
+            _on_loopback(bus, config["channel"])
+        except OSError:
+            bus.shutdown()
+            raise
+    return bus
+
+
+def _on_loopback(bus: can.BusABC, group: str) -> None:
+    """The bus's socket sends on the loopback interface and has joined the group there (through a
+    duplicate of its descriptor: socket options belong to the socket, which python-can keeps)."""
+    loopback = socket.inet_aton("127.0.0.1")
+    with socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + loopback)
 
 
 class JointState(NamedTuple):
@@ -85,9 +113,7 @@ class ExoDrive:
     def open(self) -> None:
         if self._bus is None:
             try:
-                self._bus = can.Bus(
-                    **bus_config(self.rig.interface, self.rig.channel), bitrate=self.rig.bitrate
-                )
+                self._bus = open_bus(self.rig.interface, self.rig.channel, bitrate=self.rig.bitrate)
             except (can.CanError, OSError, ValueError, ImportError) as exc:
                 raise DeviceError(
                     f"cannot open CAN {self.rig.interface}:{self.rig.channel}: {exc}",

@@ -20,7 +20,7 @@ from types import TracebackType
 import can
 
 from fesexo.errors import ConfigError, DeviceError
-from fesexo.hardware.exo_can import bus_config
+from fesexo.hardware.exo_can import open_bus
 
 TRACE_FORMATS = ("blf", "asc")
 STIMULATOR_CHANNEL = 2  # the drive's frames are channel 1 in the log
@@ -46,7 +46,7 @@ class WireTrace:
         self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
         try:
             self._writer = can.Logger(str(path))
-            self._bus = can.Bus(**bus_config(can_interface, can_channel), receive_own_messages=False)
+            self._bus = open_bus(can_interface, can_channel, receive_own_messages=False)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceError(
                 f"cannot trace CAN {can_interface}:{can_channel} into {path}: {exc}",

@@ -26,7 +26,7 @@ import numpy as np
 from fesexo.devices import MOTOR_MODELS, STIMULATOR_MODELS
 from fesexo.dynamics import JointStops
 from fesexo.errors import ConfigError, DeviceError
-from fesexo.hardware.exo_can import UDP_MULTICAST, bus_config
+from fesexo.hardware.exo_can import UDP_MULTICAST, open_bus
 from fesexo.hardware.joint import JointZero
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
@@ -93,7 +93,7 @@ class SimulatedRig:
         else:
             self.can_interface, self.can_channel = SHARED_INTERFACE, shared_can
             try:
-                shared_bus = can.Bus(**bus_config(SHARED_INTERFACE, shared_can))
+                shared_bus = open_bus(SHARED_INTERFACE, shared_can)
             except (can.CanError, OSError, ValueError, ImportError, DeviceError) as exc:
                 raise ConfigError(
                     f"cannot open {SHARED_INTERFACE} group {shared_can}: {exc}",
