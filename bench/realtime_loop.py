@@ -63,15 +63,25 @@ def no_cpu_latency_request() -> Iterator[None]:
         fesexo.loop.PM_QOS_CPU_LATENCY_DEVICE = device
 
 
-def host_row(late: np.ndarray, threshold_s: float) -> dict[str, object]:
-    misses = int((late > threshold_s).sum())
+def row(
+    status: str, late: np.ndarray, threshold_s: float, fes_every: int = 0, mpc_every: int = 0
+) -> dict[str, object]:
+    """One row: lateness and misses, each miss attributed to an FES update (every fes_every-th
+    period, 0: none), else an MPC request (every mpc_every-th, 0: none), else to nothing of ours."""
+    k = np.nonzero(late > threshold_s)[0]
+    fes = (k % fes_every == 0) if fes_every else np.zeros(k.size, dtype=bool)
+    mpc = ((k % mpc_every == 0) & ~fes) if mpc_every else np.zeros(k.size, dtype=bool)
     return {
-        "status": "complete",
+        "status": status,
         "samples": int(late.size),
         "lateness": percentiles_ms(late),
-        "misses": misses,
-        "misses_by_cause": {"fes update": 0, "mpc request": 0, "other": misses},
-        "worst_miss_ms": float(late.max() * 1e3),
+        "misses": int(k.size),
+        "misses_by_cause": {
+            "fes update": int(fes.sum()),
+            "mpc request": int(mpc.sum()),
+            "other": int((~fes & ~mpc).sum()),
+        },
+        "worst_miss_ms": float(late.max() * 1e3) if late.size else float("nan"),
     }
 
 
@@ -89,39 +99,26 @@ def main() -> dict[str, object]:
         with realtime_scheduling() as held:
             host = bare_loop_lateness_s(13_001, c.loop_period_s, threshold_s)
         scheduling = held
-        results[f"host, no CPU latency request ({r})"] = host_row(without, threshold_s)
-        results[f"host (bare loop) ({r})"] = host_row(host, threshold_s)
+        results[f"host, no CPU latency request ({r})"] = row("complete", without, threshold_s)
+        results[f"host (bare loop) ({r})"] = row("complete", host, threshold_s)
     for condition in protocol.schedule.conditions:
+        declared = protocol.conditions[condition]
         try:
-            data = run_one_trial(protocol, condition, realtime=True)
+            data: TrialData | None = run_one_trial(protocol, condition, realtime=True)
             status = "complete"
         except FesexoError as exc:
             status = f"stopped: {exc.message}"
-            data: TrialData | None = getattr(exc, "trial", None)  # none if it stopped before the trial
-            if data is None:
-                results[condition] = {"status": status + " (before the trial)", "samples": 0,
-                                      "lateness": percentiles_ms(np.zeros(0)), "misses": 0,
-                                      "misses_by_cause": {"fes update": 0, "mpc request": 0, "other": 0},
-                                      "worst_miss_ms": float("nan")}  # fmt: skip
-                continue
-        late = data.late
-        k = np.nonzero(late > threshold_s)[0]
-        declared = protocol.conditions[condition]
-        fes = declared.fes & (k % fes_every == 0)
-        mpc = (declared.controller == "mpc") & (k % mpc_every == 0) & ~fes
-        causes = {
-            "fes update": int(fes.sum()),
-            "mpc request": int(mpc.sum()),
-            "other": int((~fes & ~mpc).sum()),
-        }
-        results[condition] = {
-            "status": status,
-            "samples": int(late.size),
-            "lateness": percentiles_ms(late),
-            "misses": int(k.size),
-            "misses_by_cause": causes,
-            "worst_miss_ms": float(late.max() * 1e3) if late.size else float("nan"),
-        }
+            data = getattr(exc, "trial", None)  # none if it stopped before the trial
+        if data is None:
+            results[condition] = row(status + " (before the trial)", np.zeros(0), threshold_s)
+            continue
+        results[condition] = row(
+            status,
+            data.late,
+            threshold_s,
+            fes_every if declared.fes else 0,
+            mpc_every if declared.controller == "mpc" else 0,
+        )
     table(
         f"real-time loop at {1 / c.loop_period_s:.0f} Hz, one full trial each "
         f"(miss: > {threshold_s * 1e3:.1f} ms late; {scheduling})",
