@@ -24,6 +24,7 @@ from fesexo.cli.ui import (
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.hardware.connect import Wiring
 from fesexo.hardware.exo_can import bus_config
+from fesexo.hardware.sim.motor_node import LateReply, SimulatedMotorNode
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.loop import REALTIME_PRIORITY, freeze_interpreter, realtime_scheduling
 from fesexo.protocol import load_protocol
@@ -213,10 +214,37 @@ def serve(
         )
         console.print(f"the rig's threads run under {scheduling}; press Ctrl-C to stop")
         console.file.flush()  # tools reading this through a pipe need the port path now
+        late = 0
         try:
             while lost_signal() is None:  # a Ctrl-C whose exception a library swallowed still stops it
                 time.sleep(0.2)
+                late += _report_late_replies(rig.motor)
             raise_if_signalled()
         except (CtrlC, KeyboardInterrupt):
             SIGNALS_RECEIVED.clear()  # acted on: how a served rig is stopped, not a failure
-            console.print("stopped")
+            late += _report_late_replies(rig.motor)
+            console.print(f"stopped ({late} late {'reply' if late == 1 else 'replies'} while served)")
+
+
+def late_replies_line(replies: list[LateReply], budget_s: float) -> str:
+    """One line for the served drive's replies that left after a host stops waiting: the host
+    running the rig did not schedule it in time, which a host's 'no reply' stop then means."""
+    n, longest_ms = len(replies), max(r.latency_s for r in replies) * 1e3
+    which = "a reply" if n == 1 else f"{n} replies"
+    return (
+        f"late: the simulated drive sent {which} more than {budget_s * 1e3:.0f} ms (the protocol's "
+        f"can_reply_timeout_s) after the frame arrived, the longest {longest_ms:.1f} ms: this host did "
+        "not run the served rig in time (a host waiting on it stops with 'no reply'): serve it under "
+        "SCHED_FIFO (as root) on CPUs it need not share with other work"
+    )
+
+
+def _report_late_replies(motor: SimulatedMotorNode) -> int:
+    """Print what the drive's thread has recorded since the last call; how many there were."""
+    replies: list[LateReply] = []
+    while motor.late_replies:
+        replies.append(motor.late_replies.popleft())
+    if replies and motor.reply_budget_s is not None:
+        console.print(escape(late_replies_line(replies, motor.reply_budget_s)), soft_wrap=True)
+        console.file.flush()  # a tool reading this through a pipe sees it as it happens
+    return len(replies)

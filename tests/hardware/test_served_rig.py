@@ -14,6 +14,8 @@ import re
 import signal
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -35,6 +37,25 @@ SUBJECT = "S41"
 class Served:
     def __init__(self, proc: subprocess.Popen[str], group: str, port: str) -> None:
         self.proc, self.group, self.port = proc, group, port
+        self.lines: list[str] = []  # what the served rig printed after its first line
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    def late_reports(self) -> int:
+        """How many times the served drive has said it answered later than a host waits."""
+        return sum(line.startswith("late: ") for line in self.lines)
+
+    def stop(self) -> str:
+        """Ctrl-C, as its operator stops it; what it printed."""
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(timeout=15)
+        self._reader.join(timeout=5)
+        return "".join(self.lines)
 
     @property
     def viewer_args(self) -> list[str]:
@@ -68,26 +89,39 @@ def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
         first = proc.stdout.readline()
         match = re.search(r"(/dev/pts/\d+)", first)
         assert match, first + (proc.stderr.read() if proc.stderr and proc.poll() is not None else "")
-        yield Served(proc, group, match.group(1))
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=15)
-        assert proc.returncode == 0 and "stopped" in out
+        rig = Served(proc, group, match.group(1))
+        yield rig
+        out = rig.stop()
+        assert proc.returncode == 0 and "stopped (" in out, out
     finally:
         if proc.poll() is None:
             proc.kill()
 
 
-ATTEMPTS = 3  # a command and up to two reruns, as an operator would after deadline stops
+ATTEMPTS = 5  # a command and up to four reruns, as an operator would after timing stops
+LATE_REPORT_WAIT_S = 2.0  # the served rig prints what it sent late within 0.2 s
 
 
-def _resuming(*args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
-    """A wizard command, rerun if a deadline safety stop ended it: on the wall clock a loaded host
-    can miss the 1 kHz loop's deadlines (the supervisor stopping the rig then is the envelope
-    working), and the operator's answer is to rerun, which resumes where it stopped."""
+def _resuming(served: Served, *args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
+    """A wizard command, rerun if the wall clock stopped it: a loaded host can miss the 1 kHz loop's
+    deadlines, or not run the served drive's process in time for a reply (the supervisor stopping
+    the rig then is the envelope working), and the operator's answer is to rerun, which resumes
+    where it stopped. A 'no reply' stop is rerun only when the served drive itself reports that it
+    answered late; any other stop fails the test."""
     for _ in range(ATTEMPTS):
+        reports = served.late_reports()
         done = fesexo_cli(*args, answers=answers)
-        if not (done.returncode == 3 and "safety stop (deadline)" in done.stderr):
+        if done.returncode != 3:
             break
+        if "safety stop (deadline)" in done.stderr:
+            continue
+        if "no reply from motor" not in done.stderr:
+            break
+        waited = time.monotonic() + LATE_REPORT_WAIT_S
+        while served.late_reports() == reports and time.monotonic() < waited:
+            time.sleep(0.05)
+        if served.late_reports() == reports:
+            break  # the drive answered in time: the reply was lost on the way, which is a failure
     return done
 
 
@@ -128,7 +162,7 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     try:
         # a calibration step (the zero comes first), then the rest: a person answers the comfort
         # questions on a hardware rig, --yes or not (here: yes to each)
-        gravity = _resuming("calibrate", *common, "--step", "gravity", *served.wiring())
+        gravity = _resuming(served, "calibrate", *common, "--step", "gravity", *served.wiring())
         assert gravity.returncode == 0, gravity.stdout[-3000:] + gravity.stderr[-3000:]
         assert "joint zeroed at 0°" in gravity.stdout or "done so far: zero" in gravity.stdout
     finally:
@@ -139,7 +173,7 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     assert {0, protocol.rig.exo.motor_id} <= {m.arbitration_id for m in heard}
     # (the listener is gone before the longest step: on two cores its receiving competes with the
     # rig's loops for the CPU; python-can's logger watches the trial below)
-    rest = _resuming("calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
+    rest = _resuming(served, "calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
     assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
     assert "calibration of S41 complete" in rest.stdout
     # python-can's own logger on the channel, as the served rig says to watch it
@@ -151,10 +185,10 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
         text=True,
     )
     try:
-        checked = fesexo_cli("rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
+        checked = _resuming(served, "rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
         assert checked.returncode == 0, checked.stdout[-3000:] + checked.stderr[-3000:]
         assert "held" in checked.stdout and "acknowledged" in checked.stdout
-        trial = _resuming("run", *common, "--condition", "pd", *served.wiring())
+        trial = _resuming(served, "run", *common, "--condition", "pd", *served.wiring())
         assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
     finally:
         logger.send_signal(signal.SIGINT)

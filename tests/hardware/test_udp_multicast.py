@@ -1,14 +1,20 @@
-"""fesexo's udp_multicast wire (a served rig and its host) stays on this host's loopback interface."""
+"""fesexo's udp_multicast wire (a served rig and its host): it stays on this host's loopback
+interface, and the served drive reports the replies its process could not send in time."""
 
 from __future__ import annotations
 
 import random
 import socket
+import time
 
 import can
 import pytest
 
+from fesexo.cli.rig import late_replies_line
+from fesexo.hardware.cubemars import EXIT_MOTOR_MODE
 from fesexo.hardware.exo_can import bus_config, open_bus
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.protocol import Protocol
 
 pytestmark = pytest.mark.skipif(not hasattr(socket, "SO_REUSEPORT"), reason="python-can's udp_multicast")
 
@@ -35,3 +41,47 @@ def test_a_udp_multicast_wire_sends_on_loopback_and_python_can_tools_still_hear_
     finally:
         for bus in (rig, host, viewer):
             bus.shutdown()
+
+
+def _answered(host: can.BusABC, motor_id: int) -> can.Message:
+    """The drive's reply to a motor-mode-off frame (skipping the host's own frame on the group)."""
+    host.send(can.Message(arbitration_id=motor_id, data=EXIT_MOTOR_MODE, is_extended_id=False))
+    while True:
+        msg = host.recv(2.0)
+        assert msg is not None, "the served drive did not answer"
+        if msg.arbitration_id == 0:
+            return msg
+
+
+def test_a_served_drive_records_each_reply_it_sent_later_than_a_host_waits(protocol: Protocol) -> None:
+    channel = _channel()
+    with SimulatedRig(protocol, "S41", clock="realtime", shared_can=channel) as rig:
+        host = open_bus("udp_multicast", channel)
+        try:
+            motor_id = protocol.rig.exo.motor_id
+            for _ in range(20):
+                _answered(host, motor_id)
+            time.sleep(0.1)
+            # answered at once, as a drive does: not reported (a loaded host may delay a few)
+            assert len(rig.motor.late_replies) < 10
+            rig.motor.late_replies.clear()
+            held_s = 3 * protocol.safety.can_reply_timeout_s
+            with rig.lock:  # the drive's thread cannot run (as when its process is not scheduled)
+                host.send(can.Message(arbitration_id=motor_id, data=EXIT_MOTOR_MODE, is_extended_id=False))
+                sent_s = time.time()
+                time.sleep(held_s)
+            while (msg := host.recv(2.0)) is not None and msg.arbitration_id != 0:
+                pass
+            assert msg is not None, "the held drive answered nothing"
+            recorded = time.monotonic() + 1.0  # (recorded once the reply is sent: the host may hear it first)
+            while not rig.motor.late_replies and time.monotonic() < recorded:
+                time.sleep(0.01)
+            late = list(rig.motor.late_replies)
+        finally:
+            host.shutdown()
+    held = max(late, key=lambda r: r.latency_s)
+    assert held_s <= held.latency_s < held_s + 0.5
+    assert abs(held.arrived_s - sent_s) < 0.05  # the frame's arrival, not the handling's start
+    line = late_replies_line([held] * 3, protocol.safety.can_reply_timeout_s)
+    assert line.startswith("late: ") and "3 replies" in line and "10 ms" in line and "'no reply'" in line
+    assert f"the longest {held.latency_s * 1e3:.1f} ms" in line

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -44,6 +45,17 @@ class MotorFaults:
     delay_s: float = 0.0  # answer this late (wall time), from another thread
 
 
+@dataclass(frozen=True)
+class LateReply:
+    """A served drive's reply that left later after its frame arrived than a host waits for one."""
+
+    arrived_s: float  # the frame's arrival, the kernel's receive time (wall clock, time.time())
+    latency_s: float  # from that arrival to the reply's send
+
+
+LATE_REPLIES_KEPT = 1000  # a rig nobody reads the late replies of keeps only the latest
+
+
 class SimulatedMotorNode:
     """The far side of the CAN wire: one AK drive moving the simulated elbow."""
 
@@ -59,13 +71,16 @@ class SimulatedMotorNode:
         stamp: Callable[[], float] = time.time,
         mount: JointZero | None = None,
         bus: can.BusABC | None = None,
+        reply_budget_s: float | None = None,
     ) -> None:
         """clock: the rig's wall clock (seconds since the rig started) in real time; None in lockstep.
         stamp: the clock its replies are timestamped on (the rig's). mount: how the drive sits on the
         elbow, its transmission and the origin it powered up with (its position at the joint's 0);
         none: on the joint's axis, powered up at 0. bus: a python-can bus other processes share (a
         served rig's udp_multicast), whose frames a notifier thread answers; none: the in-process
-        simulated wire, answered inside the sender's send."""
+        simulated wire, answered inside the sender's send. reply_budget_s: on a shared bus, a reply
+        that leaves later than this after its frame arrived is kept in ``late_replies`` (its
+        process was not run in time: a real drive's firmware would have answered)."""
         self.body = body
         self.outputs = outputs
         self.channel = channel
@@ -86,6 +101,8 @@ class SimulatedMotorNode:
         self._frozen: SensorReading | None = None
         self.held_at_rad: float | None = None  # while released, the operator holds the arm here
         self._notifier: can.Notifier | None = None
+        self.reply_budget_s = reply_budget_s if bus is not None else None
+        self.late_replies: deque[LateReply] = deque(maxlen=LATE_REPLIES_KEPT)  # appended by the wire's thread
         if bus is None:
             self._bus: can.BusABC = SimulatedCanBus(channel, handler=self._on_frame, clock=stamp)
         else:
@@ -195,3 +212,8 @@ class SimulatedMotorNode:
                 if self.lockstep:
                     self.advance()
             self._reply()
+        if self.reply_budget_s is not None:
+            # a shared bus stamps a frame with the kernel's receive time, on the wall clock
+            latency_s = time.time() - msg.timestamp
+            if latency_s > self.reply_budget_s:
+                self.late_replies.append(LateReply(msg.timestamp, latency_s))

@@ -114,6 +114,7 @@ class SimulatedRig:
             stamp=self.now,
             mount=self.mount,
             bus=shared_bus,
+            reply_budget_s=s.can_reply_timeout_s,  # what a host of this protocol waits for a reply
         )
         if hold_released_at_reference:
             self.motor.held_at_rad = exo.reference_posture_rad
