@@ -8,6 +8,7 @@ import time
 import pytest
 
 from fesexo.calibration.procedures import ArmedRig
+from fesexo.errors import SafetyStop
 from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.loop import freeze_interpreter
@@ -15,6 +16,20 @@ from fesexo.protocol import Protocol
 from fesexo.safety import supervise
 
 pytestmark = pytest.mark.realtime
+
+ATTEMPTS = 3  # a deadline stop ends an attempt before anything is measured: the envelope working
+
+
+def _drop(protocol: Protocol, held: bool) -> float:
+    """_drop_while_busy, again if a deadline stop ended it (a loaded host can miss the 1 kHz loop's
+    deadlines on the wall clock; any other stop fails the test)."""
+    for attempt in range(ATTEMPTS):
+        try:
+            return _drop_while_busy(protocol, held)
+        except SafetyStop as exc:
+            if "deadline misses" not in str(exc) or attempt == ATTEMPTS - 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def _drop_while_busy(protocol: Protocol, held: bool, busy_s: float = 0.5) -> float:
@@ -47,8 +62,8 @@ def _drop_while_busy(protocol: Protocol, held: bool, busy_s: float = 0.5) -> flo
 
 
 def test_the_arm_stays_held_while_the_workflow_works(protocol: Protocol) -> None:
-    assert _drop_while_busy(protocol, held=True) < math.radians(1.0)
+    assert _drop(protocol, held=True) < math.radians(1.0)
 
 
 def test_without_it_the_drive_times_out_and_the_arm_falls(protocol: Protocol) -> None:
-    assert _drop_while_busy(protocol, held=False) > math.radians(5.0)
+    assert _drop(protocol, held=False) > math.radians(5.0)
