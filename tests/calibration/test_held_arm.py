@@ -29,6 +29,7 @@ def _drop(protocol: Protocol, held: bool) -> float:
         except SafetyStop as exc:
             if "deadline misses" not in str(exc) or attempt == ATTEMPTS - 1:
                 raise
+        time.sleep(2.0 * 2**attempt)  # a loaded host's bad spell lasts seconds: wait it out
     raise AssertionError("unreachable")
 
 

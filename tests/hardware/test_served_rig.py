@@ -98,31 +98,40 @@ def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
             proc.kill()
 
 
-ATTEMPTS = 5  # a command and up to four reruns, as an operator would after timing stops
+RERUN_WINDOW_S = 240.0  # timing stops are rerun for this long after a command's first attempt ...
+FIRST_PAUSE_S = 2.0  # ... after a pause that doubles (bad spells of a shared VM last seconds to minutes)
+LONGEST_PAUSE_S = 30.0
 LATE_REPORT_WAIT_S = 2.0  # the served rig prints what it sent late within 0.2 s
 
 
+def _stopped_by_the_clock(done: subprocess.CompletedProcess[str], served: Served, reports: int) -> bool:
+    """Whether the wall clock stopped this attempt: a deadline stop (a loaded host missed the 1 kHz
+    loop's deadlines), or a 'no reply' stop the served drive itself reports it answered late for
+    (its process was not run in time). Any other stop is a failure."""
+    if done.returncode != 3:
+        return False
+    if "safety stop (deadline)" in done.stderr:
+        return True
+    if "no reply from motor" not in done.stderr:
+        return False
+    waited = time.monotonic() + LATE_REPORT_WAIT_S
+    while served.late_reports() == reports and time.monotonic() < waited:
+        time.sleep(0.05)
+    return served.late_reports() > reports  # else the drive answered in time and the reply was lost
+
+
 def _resuming(served: Served, *args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
-    """A wizard command, rerun if the wall clock stopped it: a loaded host can miss the 1 kHz loop's
-    deadlines, or not run the served drive's process in time for a reply (the supervisor stopping
-    the rig then is the envelope working), and the operator's answer is to rerun, which resumes
-    where it stopped. A 'no reply' stop is rerun only when the served drive itself reports that it
-    answered late; any other stop fails the test."""
-    for _ in range(ATTEMPTS):
+    """A wizard command, rerun as an operator would when the wall clock stopped it (the supervisor
+    stopping the rig then is the envelope working): the rerun resumes where it stopped, after a
+    pause, for up to RERUN_WINDOW_S. What the test asserts of the command's result is unchanged."""
+    give_up, pause_s = time.monotonic() + RERUN_WINDOW_S, FIRST_PAUSE_S
+    while True:
         reports = served.late_reports()
         done = fesexo_cli(*args, answers=answers)
-        if done.returncode != 3:
-            break
-        if "safety stop (deadline)" in done.stderr:
-            continue
-        if "no reply from motor" not in done.stderr:
-            break
-        waited = time.monotonic() + LATE_REPORT_WAIT_S
-        while served.late_reports() == reports and time.monotonic() < waited:
-            time.sleep(0.05)
-        if served.late_reports() == reports:
-            break  # the drive answered in time: the reply was lost on the way, which is a failure
-    return done
+        if not _stopped_by_the_clock(done, served, reports) or time.monotonic() > give_up:
+            return done
+        time.sleep(pause_s)
+        pause_s = min(2 * pause_s, LONGEST_PAUSE_S)
 
 
 def _comfort_answers(protocol: Protocol) -> str:
