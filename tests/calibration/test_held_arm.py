@@ -14,23 +14,22 @@ from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.loop import freeze_interpreter
 from fesexo.protocol import Protocol
 from fesexo.safety import supervise
+from tests.rerun import Backoff
 
 pytestmark = pytest.mark.realtime
 
-ATTEMPTS = 3  # a deadline stop ends an attempt before anything is measured: the envelope working
-
 
 def _drop(protocol: Protocol, held: bool) -> float:
-    """_drop_while_busy, again if a deadline stop ended it (a loaded host can miss the 1 kHz loop's
-    deadlines on the wall clock; any other stop fails the test)."""
-    for attempt in range(ATTEMPTS):
+    """_drop_while_busy, again after a pause (Backoff) if a deadline stop ended it before anything
+    was measured (a loaded host can miss the 1 kHz loop's deadlines on the wall clock; any other
+    stop fails the test)."""
+    backoff = Backoff(window_s=120.0)
+    while True:
         try:
             return _drop_while_busy(protocol, held)
         except SafetyStop as exc:
-            if "deadline misses" not in str(exc) or attempt == ATTEMPTS - 1:
+            if "deadline misses" not in str(exc) or not backoff.another():
                 raise
-        time.sleep(2.0 * 2**attempt)  # a loaded host's bad spell lasts seconds: wait it out
-    raise AssertionError("unreachable")
 
 
 def _drop_while_busy(protocol: Protocol, held: bool, busy_s: float = 0.5) -> float:

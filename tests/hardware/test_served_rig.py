@@ -28,6 +28,7 @@ from fesexo.protocol import Protocol
 from fesexo.session.store import Session
 from tests.conftest import fesexo_cli
 from tests.quick import QUICK
+from tests.rerun import Backoff
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
@@ -98,9 +99,6 @@ def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
             proc.kill()
 
 
-RERUN_WINDOW_S = 240.0  # timing stops are rerun for this long after a command's first attempt ...
-FIRST_PAUSE_S = 2.0  # ... after a pause that doubles (bad spells of a shared VM last seconds to minutes)
-LONGEST_PAUSE_S = 30.0
 LATE_REPORT_WAIT_S = 2.0  # the served rig prints what it sent late within 0.2 s
 
 
@@ -123,15 +121,13 @@ def _stopped_by_the_clock(done: subprocess.CompletedProcess[str], served: Served
 def _resuming(served: Served, *args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
     """A wizard command, rerun as an operator would when the wall clock stopped it (the supervisor
     stopping the rig then is the envelope working): the rerun resumes where it stopped, after a
-    pause, for up to RERUN_WINDOW_S. What the test asserts of the command's result is unchanged."""
-    give_up, pause_s = time.monotonic() + RERUN_WINDOW_S, FIRST_PAUSE_S
+    pause (Backoff). What the test asserts of the command's result is unchanged."""
+    backoff = Backoff()
     while True:
         reports = served.late_reports()
         done = fesexo_cli(*args, answers=answers)
-        if not _stopped_by_the_clock(done, served, reports) or time.monotonic() > give_up:
+        if not _stopped_by_the_clock(done, served, reports) or not backoff.another():
             return done
-        time.sleep(pause_s)
-        pause_s = min(2 * pause_s, LONGEST_PAUSE_S)
 
 
 def _comfort_answers(protocol: Protocol) -> str:

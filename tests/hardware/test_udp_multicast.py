@@ -43,9 +43,12 @@ def test_a_udp_multicast_wire_sends_on_loopback_and_python_can_tools_still_hear_
             bus.shutdown()
 
 
-def _answered(host: can.BusABC, motor_id: int) -> can.Message:
-    """The drive's reply to a motor-mode-off frame (skipping the host's own frame on the group)."""
+def _send_exit(host: can.BusABC, motor_id: int) -> None:
     host.send(can.Message(arbitration_id=motor_id, data=EXIT_MOTOR_MODE, is_extended_id=False))
+
+
+def _reply(host: can.BusABC) -> can.Message:
+    """The drive's next reply (skipping the host's own frame on the group)."""
     while True:
         msg = host.recv(2.0)
         assert msg is not None, "the served drive did not answer"
@@ -60,19 +63,18 @@ def test_a_served_drive_records_each_reply_it_sent_later_than_a_host_waits(proto
         try:
             motor_id = protocol.rig.exo.motor_id
             for _ in range(20):
-                _answered(host, motor_id)
+                _send_exit(host, motor_id)
+                _reply(host)
             time.sleep(0.1)
             # answered at once, as a drive does: not reported (a loaded host may delay a few)
             assert len(rig.motor.late_replies) < 10
             rig.motor.late_replies.clear()
             held_s = 3 * protocol.safety.can_reply_timeout_s
             with rig.lock:  # the drive's thread cannot run (as when its process is not scheduled)
-                host.send(can.Message(arbitration_id=motor_id, data=EXIT_MOTOR_MODE, is_extended_id=False))
+                _send_exit(host, motor_id)
                 sent_s = time.time()
                 time.sleep(held_s)
-            while (msg := host.recv(2.0)) is not None and msg.arbitration_id != 0:
-                pass
-            assert msg is not None, "the held drive answered nothing"
+            _reply(host)
             recorded = time.monotonic() + 1.0  # (recorded once the reply is sent: the host may hear it first)
             while not rig.motor.late_replies and time.monotonic() < recorded:
                 time.sleep(0.01)
