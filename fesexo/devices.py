@@ -45,6 +45,9 @@ class MotorModel:
     peak_torque_nm: float  # [AK-SPEC]
     kp_max: float = 500.0  # [AK-MAN] 0–500
     kd_max: float = 5.0  # [AK-MAN] 0–5
+    # how long the drive keeps its torque without a command before it drops it: *assumed*, AK-MAN does
+    # not state the MIT-mode firmware's timeout (docs/devices.md, "The command timeout")
+    command_timeout_s: float = 0.1
 
     @property
     def torque_limit_nm(self) -> float:

@@ -2,11 +2,11 @@
 
 Limits come from the devices, the protocol and the subject's calibration. Any violation or
 fault (out-of-range or non-finite request, device error, lost reply, stale or jumping encoder,
-joint or velocity limit, too many deadline misses, SIGINT/SIGTERM) drives the rig to the safe
-state — stimulation stopped, zero torque, motor mode exited — records an event, and raises
-SafetyStop. Controllers saturate their own outputs; the supervisor never sends a request it
-would have to alter, except for soft joint limits, pulse-width slew limiting and quantization
-toward zero onto the device's steps (what it checks is what it sends).
+joint or velocity limit, too many deadline misses or one as long as the drive's command timeout,
+SIGINT/SIGTERM) drives the rig to the safe state — stimulation stopped, zero torque, motor mode
+exited — records an event, and raises SafetyStop. Controllers saturate their own outputs; the
+supervisor never sends a request it would have to alter, except for soft joint limits, pulse-width
+slew limiting and quantization toward zero onto the device's steps (what it checks is what it sends).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from types import FrameType
 
-from fesexo.devices import STIMULATOR_MODELS
+from fesexo.devices import MOTOR_MODELS, STIMULATOR_MODELS
 from fesexo.errors import DeviceError, JointZeroError, SafetyStop
 from fesexo.hardware.exo_can import JointState
 from fesexo.hardware.interfaces import Devices, JointDrive, Stimulator
@@ -73,8 +73,12 @@ class Supervisor:
         current_a: dict[str, float],
         pw_max_s: dict[str, float] | None = None,
         subject_current_a: dict[str, float] | None = None,
+        drive_command_timeout_s: float = math.inf,
     ) -> None:
+        """drive_command_timeout_s: how long the drive keeps its torque without a command (its
+        model's, fesexo.devices); a period at least this late trips, the drive having let go."""
         self.safety = safety
+        self.drive_command_timeout_s = drive_command_timeout_s
         self.exo = exo
         self.stimulator = stimulator
         self.device = STIMULATOR_MODELS[stimulator_kind]
@@ -328,6 +332,17 @@ class Supervisor:
         self.deadline_misses = 0
 
     def deadline_missed(self, late_s: float) -> None:
+        """A period ended ``late_s`` past its deadline. One at least the drive's command timeout late
+        trips at once: the drive went that long without a command and dropped its torque, so the arm
+        fell unsupported (a measurement or trial would go on with it spoiled); else it counts against
+        the budget."""
+        if late_s >= self.drive_command_timeout_s:
+            raise self.trip(
+                "deadline",
+                f"a period {late_s * 1e3:.0f} ms late: the drive went longer than its "
+                f"{self.drive_command_timeout_s * 1e3:.0f} ms command timeout without a command and "
+                "dropped its torque",
+            )
         if self.only_holding:
             # holding the arm beside the workflow's work (ArmedRig.held): no measurement to spoil;
             # what matters is that the drive hears from the loop well within its command timeout
@@ -382,4 +397,5 @@ def supervise(
         st.current_a if current_a is None else current_a,
         pw_max_s,
         subject_current_a,
+        MOTOR_MODELS[protocol.rig.exo.motor_model].command_timeout_s,
     )

@@ -13,11 +13,13 @@ from typing import Any
 
 import pytest
 
+from fesexo.devices import MOTOR_MODELS
 from fesexo.errors import SafetyStop
 from fesexo.hardware.cubemars import MotorFault
 from fesexo.hardware.exo_can import JointState
+from fesexo.hardware.interfaces import Devices
 from fesexo.protocol import Protocol
-from fesexo.safety import Supervisor
+from fesexo.safety import Supervisor, supervise
 
 
 def _state(theta_deg: float, theta_dot_deg_s: float = 0.0, tau_nm: float = 0.0) -> JointState:
@@ -82,7 +84,7 @@ class Clock:
 
 
 def _supervisor(
-    protocol: Protocol, *states: JointState
+    protocol: Protocol, *states: JointState, drive_command_timeout_s: float = math.inf
 ) -> tuple[Supervisor, ScriptedDrive, ScriptedStimulator]:
     drive, stim = ScriptedDrive(list(states)), ScriptedStimulator()
     st = protocol.rig.stimulator
@@ -95,6 +97,7 @@ def _supervisor(
         1e-3,
         st.channels,
         st.current_a,  # type: ignore[arg-type]
+        drive_command_timeout_s=drive_command_timeout_s,
     )
     return sup, drive, stim
 
@@ -189,6 +192,25 @@ def test_the_deadline_budget_allows_its_misses_and_trips_on_the_next(protocol: P
     sup.reset_deadline_budget()
     sup.deadline_missed(0.002)
     assert sup.armed
+
+
+def test_a_period_as_late_as_the_drives_command_timeout_trips_at_once(protocol: Protocol) -> None:
+    """The drive has gone without a command for as long as it keeps its torque: the arm is unsupported,
+    and one miss of the budget must not let the loop carry on as if nothing had happened."""
+    sup, drive, stim = _supervisor(protocol, _state(0.0), drive_command_timeout_s=0.1)
+    sup.arm(40.0)
+    sup.deadline_missed(0.099)  # late, but the drive still holds: one miss of the budget
+    assert sup.armed and sup.deadline_misses == 1
+    with pytest.raises(SafetyStop, match=r"deadline.*100 ms late.*100 ms command timeout"):
+        sup.deadline_missed(0.1)
+    _tripped(sup, drive, stim, "deadline")
+
+
+def test_the_supervisor_knows_the_protocols_drive_command_timeout(protocol: Protocol) -> None:
+    drive, stim = ScriptedDrive([_state(0.0)]), ScriptedStimulator()
+    sup = supervise(protocol, Devices(drive, stim, Clock()))  # type: ignore[arg-type]
+    timeout_s = MOTOR_MODELS[protocol.rig.exo.motor_model].command_timeout_s
+    assert sup.drive_command_timeout_s == timeout_s == pytest.approx(0.1)
 
 
 @pytest.mark.parametrize(

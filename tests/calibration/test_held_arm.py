@@ -21,14 +21,15 @@ pytestmark = pytest.mark.realtime
 
 def _drop(protocol: Protocol, held: bool) -> float:
     """_drop_while_busy, again after a pause (Backoff) if a deadline stop ended it before anything
-    was measured (a loaded host can miss the 1 kHz loop's deadlines on the wall clock; any other
-    stop fails the test)."""
+    was measured (a loaded host can miss the 1 kHz loop's deadlines on the wall clock, or stall past
+    the drive's command timeout; any other stop fails the test)."""
     backoff = Backoff(window_s=120.0)
     while True:
         try:
             return _drop_while_busy(protocol, held)
         except SafetyStop as exc:
-            if "deadline misses" not in str(exc) or not backoff.another():
+            clock = "deadline misses" in str(exc) or "command timeout" in str(exc)
+            if not clock or not backoff.another():
                 raise
 
 

@@ -104,7 +104,8 @@ LATE_REPORT_WAIT_S = 2.0  # the served rig prints what it sent late within 0.2 s
 
 def _stopped_by_the_clock(done: subprocess.CompletedProcess[str], served: Served, reports: int) -> bool:
     """Whether the wall clock stopped this attempt: a deadline stop (a loaded host missed the 1 kHz
-    loop's deadlines), or a 'no reply' stop the served drive itself reports it answered late for
+    loop's deadlines, or stalled past the drive's command timeout, so the arm fell: it is not left to
+    trip the velocity limit), or a 'no reply' stop the served drive itself reports it answered late for
     (its process was not run in time). Any other stop is a failure."""
     if done.returncode != 3:
         return False

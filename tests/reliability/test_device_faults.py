@@ -8,6 +8,7 @@ after the fault is cleared and the operator re-arms.
 from __future__ import annotations
 
 import functools
+import re
 import shutil
 import time
 import zlib
@@ -39,6 +40,7 @@ from fesexo.workflow import trials as trials_workflow
 from fesexo.workflow.rig import connected_rig
 from tests.conftest import SUBJECTS
 from tests.hardware.test_rig import stops_within_its_latency
+from tests.rerun import Backoff
 
 pytestmark = pytest.mark.slow
 
@@ -272,6 +274,45 @@ def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
         trial = caught.value.trial  # type: ignore[attr-defined]
         budget = protocol.safety.deadline_miss_budget
         assert trial.status == "aborted" and 800 < len(trial.t) <= 800 + budget + 2
+
+
+@pytest.mark.realtime
+def test_a_host_stall_past_the_drives_command_timeout_stops_the_rig_at_once(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The host stalls 150 ms once (a VM paused, a swap-in): the drive, 100 ms without a command, has
+    dropped its torque and the arm has begun to fall. The next period stops the rig, naming why,
+    instead of going on with the trial spoiled (or until the falling arm trips the velocity limit)."""
+    stalled = [False]
+
+    def stall_once(law: Callable[[], float]) -> float:
+        if not stalled[0]:
+            stalled[0] = True
+            time.sleep(0.15)
+        return law()
+
+    _break_pd_after(monkeypatch, 800, stall_once)
+    subject = SUBJECTS[1]
+    model = load_subject_model(Session.open(calibrated[subject][1], subject), protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    backoff = Backoff(window_s=120.0)
+    while True:
+        stalled[0] = False
+        with connected_rig(protocol, subject, realtime=True) as (sim, devices, sup):
+            assert sim is not None
+            devices.exo.zero = sim.exact_zero
+            sup.arm(protocol.stimulation.frequency_hz)
+            rig = ArmedRig(protocol, sup, paced=True)
+            with pytest.raises(SafetyStop, match="deadline") as caught:
+                run_trial(protocol, sup, rig.loop, "pd", model, trajectory)
+            assert not sim.motor.enabled and stops_within_its_latency(sim)
+        trial = caught.value.trial  # type: ignore[attr-defined]
+        if stalled[0] or not backoff.another():  # else a loaded host stopped it before the stall
+            break
+    late = re.search(r"a period (\d+) ms late: .* 100 ms command timeout", str(caught.value))
+    assert late and 150 <= int(late.group(1)) < 1000, str(caught.value)
+    # stopped in the period the stall ended (the 801st), the 800 before it kept as an aborted trial
+    assert trial.status == "aborted" and len(trial.t) == 800
 
 
 def test_a_stop_between_trials_is_recorded_in_the_session_file(

@@ -2,11 +2,11 @@
 
 It answers every frame like the real drive: motor mode on/off, set zero, MIT set-points with
 the impedance law τ = K_p (p − θ) + K_d (v − θ̇) + τ_ff, replies with position, velocity,
-torque, temperature and error code, and zeroes its torque by itself when commands stop for
-100 ms. The node answers inside the sender's ``send`` call (fesexo.hardware.sim.wire), so no
-thread hand-off sits between command and reply. In lockstep each set-point
-advances the body by one control period; in real time each frame first advances the body to the
-rig's wall clock (``catch_up``), so the physics runs in the periods it really spans, on the
+torque, temperature and error code, and zeroes its torque by itself when commands stop for its
+model's command timeout (fesexo.devices). The node answers inside the sender's ``send`` call
+(fesexo.hardware.sim.wire), so no thread hand-off sits between command and reply. In lockstep each
+set-point advances the body by one control period; in real time each frame first advances the body
+to the rig's wall clock (``catch_up``), so the physics runs in the periods it really spans, on the
 host's thread, with no GIL contention from a stepping thread.
 """
 
@@ -29,7 +29,6 @@ from fesexo.hardware.sim.body import Body, SensorReading
 from fesexo.hardware.sim.stimulator import StimulationOutputs
 from fesexo.hardware.sim.wire import SimulatedCanBus, data_frame
 
-COMMAND_TIMEOUT_S = 0.1
 HOST_ID = 0
 MAX_CATCH_UP_STEPS = 200  # a host stalled longer than this many periods: the gap is skipped, not replayed
 
@@ -129,7 +128,7 @@ class SimulatedMotorNode:
     def motor_torque_nm(self) -> float:
         """Torque the drive applies now for its set-point (zero when disabled or timed out)."""
         b = self.body
-        if not self.enabled or b.time_s - self.last_command_s > COMMAND_TIMEOUT_S:
+        if not self.enabled or b.time_s - self.last_command_s > self.model.command_timeout_s:
             return 0.0
         sp, mount = self.setpoint, self.mount
         theta = mount.drive_rad(b.encoder_theta_rad) - self.zero_offset_rad  # its own encoder, estimate
