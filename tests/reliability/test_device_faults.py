@@ -224,8 +224,9 @@ def test_each_device_fault_during_fesexo_run_is_recorded_in_the_session_file_and
 
 def _break_pd_after(
     monkeypatch: pytest.MonkeyPatch, good_calls: int, broken: Callable[[Callable[[], float]], float]
-) -> None:
-    """The PD law misbehaves after ``good_calls`` calls: ``broken`` gets the real law to call or not."""
+) -> list[int]:
+    """The PD law misbehaves after ``good_calls`` calls: ``broken`` gets the real law to call or not.
+    Returns the count of calls (set it to 0 to start again)."""
     calls, original = [0], pd_module.PDController.__call__
 
     def law(self: Any, *args: Any) -> float:
@@ -234,6 +235,7 @@ def _break_pd_after(
         return real() if calls[0] <= good_calls else broken(real)
 
     monkeypatch.setattr(pd_module.PDController, "__call__", law)
+    return calls
 
 
 def test_a_controller_returning_nan_stops_the_rig(
@@ -251,6 +253,30 @@ def test_a_controller_returning_nan_stops_the_rig(
         cm.__exit__(None, None, None)
 
 
+def _pd_stopped_on_the_wall_clock(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, calls: list[int], good_calls: int
+) -> SafetyStop:
+    """A pd trial on a wall-clock rig whose law _break_pd_after broke, which a deadline stop must end in
+    the safe state; that stop. A trial a loaded host stopped before the law broke (the budget's misses
+    or a stall of its own) is run again after a pause (Backoff)."""
+    subject = SUBJECTS[1]
+    model = load_subject_model(Session.open(calibrated[subject][1], subject), protocol)
+    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
+    backoff = Backoff(window_s=120.0)
+    while True:
+        calls[0] = 0
+        with connected_rig(protocol, subject, realtime=True) as (sim, devices, sup):
+            assert sim is not None
+            devices.exo.zero = sim.exact_zero
+            sup.arm(protocol.stimulation.frequency_hz)
+            rig = ArmedRig(protocol, sup, paced=True)
+            with pytest.raises(SafetyStop, match="deadline") as caught:
+                run_trial(protocol, sup, rig.loop, "pd", model, trajectory)
+            assert not sim.motor.enabled and stops_within_its_latency(sim)
+        if calls[0] > good_calls or not backoff.another():
+            return caught.value
+
+
 @pytest.mark.realtime
 def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
     calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, monkeypatch: pytest.MonkeyPatch
@@ -259,21 +285,10 @@ def test_a_controller_overrunning_its_deadline_stops_the_rig_on_the_wall_clock(
         time.sleep(0.004)  # four periods of computation in a 1 ms loop
         return law()
 
-    _break_pd_after(monkeypatch, 800, four_periods_late)
-    subject = SUBJECTS[1]
-    model = load_subject_model(Session.open(calibrated[subject][1], subject), protocol)
-    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
-    with connected_rig(protocol, subject, realtime=True) as (sim, devices, sup):
-        assert sim is not None
-        devices.exo.zero = sim.exact_zero
-        sup.arm(protocol.stimulation.frequency_hz)
-        rig = ArmedRig(protocol, sup, paced=True)
-        with pytest.raises(SafetyStop, match="deadline") as caught:
-            run_trial(protocol, sup, rig.loop, "pd", model, trajectory)
-        assert not sim.motor.enabled and stops_within_its_latency(sim)
-        trial = caught.value.trial  # type: ignore[attr-defined]
-        budget = protocol.safety.deadline_miss_budget
-        assert trial.status == "aborted" and 800 < len(trial.t) <= 800 + budget + 2
+    calls = _break_pd_after(monkeypatch, 800, four_periods_late)
+    trial = _pd_stopped_on_the_wall_clock(calibrated, protocol, calls, 800).trial  # type: ignore[attr-defined]
+    budget = protocol.safety.deadline_miss_budget
+    assert trial.status == "aborted" and 800 < len(trial.t) <= 800 + budget + 2
 
 
 @pytest.mark.realtime
@@ -291,27 +306,12 @@ def test_a_host_stall_past_the_drives_command_timeout_stops_the_rig_at_once(
             time.sleep(0.15)
         return law()
 
-    _break_pd_after(monkeypatch, 800, stall_once)
-    subject = SUBJECTS[1]
-    model = load_subject_model(Session.open(calibrated[subject][1], subject), protocol)
-    trajectory = load_trajectory(protocol.trajectory, protocol.safety, rest_angle_rad=model.theta_rest_rad)
-    backoff = Backoff(window_s=120.0)
-    while True:
-        stalled[0] = False
-        with connected_rig(protocol, subject, realtime=True) as (sim, devices, sup):
-            assert sim is not None
-            devices.exo.zero = sim.exact_zero
-            sup.arm(protocol.stimulation.frequency_hz)
-            rig = ArmedRig(protocol, sup, paced=True)
-            with pytest.raises(SafetyStop, match="deadline") as caught:
-                run_trial(protocol, sup, rig.loop, "pd", model, trajectory)
-            assert not sim.motor.enabled and stops_within_its_latency(sim)
-        trial = caught.value.trial  # type: ignore[attr-defined]
-        if stalled[0] or not backoff.another():  # else a loaded host stopped it before the stall
-            break
-    late = re.search(r"a period (\d+) ms late: .* 100 ms command timeout", str(caught.value))
-    assert late and 150 <= int(late.group(1)) < 1000, str(caught.value)
+    calls = _break_pd_after(monkeypatch, 800, stall_once)
+    stop = _pd_stopped_on_the_wall_clock(calibrated, protocol, calls, 800)
+    late = re.search(r"a period (\d+) ms late: .* 100 ms command timeout", str(stop))
+    assert late and 150 <= int(late.group(1)) < 1000, str(stop)
     # stopped in the period the stall ended (the 801st), the 800 before it kept as an aborted trial
+    trial = stop.trial  # type: ignore[attr-defined]
     assert trial.status == "aborted" and len(trial.t) == 800
 
 
