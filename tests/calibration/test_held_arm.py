@@ -34,16 +34,19 @@ def _drop(protocol: Protocol, held: bool) -> float:
 
 
 def _drop_while_busy(protocol: Protocol, held: bool, busy_s: float = 0.5) -> float:
-    """Hold the arm at −20°, then do busy_s of other work (with or without held()); how far it fell."""
+    """Hold the arm at −20°, then do busy_s of other work (with or without held()); how far it fell.
+    The operator holds the arm at −20° until the drive is armed, so no move on the wall clock comes
+    first (1.3 s of moves and holds before: in a bad spell of this VM, 15–40 misses a second, every
+    attempt's setup met the 20-miss budget for two minutes)."""
     with SimulatedRig(protocol, "S05", clock="realtime", theta0_rad=math.radians(-20.0)) as rig:
         devices = open_devices(protocol, rig, zero=rig.exact_zero)
         try:
             sup = supervise(protocol, devices)
             freeze_interpreter()  # before arming, as connected_rig does on the wall clock
-            sup.arm(protocol.stimulation.frequency_hz)
+            with rig.arm_held_at(math.radians(-20.0)):  # the operator holds it there until the drive has it
+                sup.arm(protocol.stimulation.frequency_hz)
             arm = ArmedRig(protocol, sup, paced=True)
-            arm.move(math.radians(-20.0), 1.0)  # from wherever the released arm has come to
-            arm.hold(0.3)
+            arm.hold(0.3)  # (a short stretch on the wall clock: a loaded host's misses have less to hit)
             before = rig.body.theta_rad
             if held:
                 with arm.held():
