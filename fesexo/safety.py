@@ -28,8 +28,9 @@ from fesexo.signals import SIGNAL_EXIT_CODES, lost_signal
 
 STALE_VELOCITY_RAD_S = 0.05  # a reading that reports this much motion must change
 STALE_TORQUE_GAP_NM = 0.2  # ... as must one whose torque is this far from the command
-# While the loop only holds the arm beside other work: a period this late trips (half of the 100 ms
-# after which a drive without commands drops its torque, as the simulated AK does)
+# While the loop only holds the arm beside other work: a period this late trips (half of the AK
+# drives' 100 ms command timeout, fesexo.devices.MotorModel.command_timeout_s, after which a drive
+# without commands drops its torque)
 HOLDING_LATENESS_MAX_S = 0.05
 
 
