@@ -39,6 +39,7 @@ class Served:
     def __init__(self, proc: subprocess.Popen[str], group: str, port: str) -> None:
         self.proc, self.group, self.port = proc, group, port
         self.lines: list[str] = []  # what the served rig printed after its first line
+        self.clock_stops: list[str] = []  # the error line of each attempt the wall clock stopped
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -50,6 +51,15 @@ class Served:
     def late_reports(self) -> int:
         """How many times the served drive has said it answered later than a host waits."""
         return sum(line.startswith("late: ") for line in self.lines)
+
+    def why(self, done: subprocess.CompletedProcess[str]) -> str:
+        """A failed command's output and what the served rig reported meanwhile (its late replies)."""
+        reported = "".join(line for line in self.lines if line.startswith("late: ")) or "none\n"
+        stops = "".join(f"{line}\n" for line in self.clock_stops) or "none\n"
+        return (
+            f"{done.stdout[-3000:]}{done.stderr[-3000:]}\nserved rig's late reports:\n{reported}"
+            f"attempts the wall clock stopped (rerun):\n{stops}"
+        )
 
     def stop(self) -> str:
         """Ctrl-C, as its operator stops it; what it printed."""
@@ -105,13 +115,13 @@ LATE_REPORT_WAIT_S = 2.0  # the served rig prints what it sent late within 0.2 s
 def _stopped_by_the_clock(done: subprocess.CompletedProcess[str], served: Served, reports: int) -> bool:
     """Whether the wall clock stopped this attempt: a deadline stop (a loaded host missed the 1 kHz
     loop's deadlines, or stalled past the drive's command timeout, so the arm fell: it is not left to
-    trip the velocity limit), or a 'no reply' stop the served drive itself reports it answered late for
-    (its process was not run in time). Any other stop is a failure."""
-    if done.returncode != 3:
-        return False
-    if "safety stop (deadline)" in done.stderr:
+    trip the velocity limit), or a 'no reply' the served drive itself reports it answered late for
+    (its process was not run in time): a safety stop while the rig was armed, a device error (exit 4)
+    while the motor was released (the zero's check reads the drive first). Any other stop is a
+    failure."""
+    if done.returncode == 3 and "safety stop (deadline)" in done.stderr:
         return True
-    if "no reply from motor" not in done.stderr:
+    if done.returncode not in (3, 4) or "no reply from motor" not in done.stderr:
         return False
     waited = time.monotonic() + LATE_REPORT_WAIT_S
     while served.late_reports() == reports and time.monotonic() < waited:
@@ -127,7 +137,10 @@ def _resuming(served: Served, *args: str, answers: str = "") -> subprocess.Compl
     while True:
         reports = served.late_reports()
         done = fesexo_cli(*args, answers=answers)
-        if not _stopped_by_the_clock(done, served, reports) or not backoff.another():
+        if not _stopped_by_the_clock(done, served, reports):
+            return done
+        served.clock_stops.append(f"{args[0]}: {done.stderr.strip().splitlines()[-1]}")
+        if not backoff.another():
             return done
 
 
@@ -169,7 +182,7 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
         # a calibration step (the zero comes first), then the rest: a person answers the comfort
         # questions on a hardware rig, --yes or not (here: yes to each)
         gravity = _resuming(served, "calibrate", *common, "--step", "gravity", *served.wiring())
-        assert gravity.returncode == 0, gravity.stdout[-3000:] + gravity.stderr[-3000:]
+        assert gravity.returncode == 0, served.why(gravity)
         assert "joint zeroed at 0°" in gravity.stdout or "done so far: zero" in gravity.stdout
     finally:
         notifier.stop()
@@ -180,7 +193,7 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     # (the listener is gone before the longest step: on two cores its receiving competes with the
     # rig's loops for the CPU; python-can's logger watches the trial below)
     rest = _resuming(served, "calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
-    assert rest.returncode == 0, rest.stdout[-3000:] + rest.stderr[-3000:]
+    assert rest.returncode == 0, served.why(rest)
     assert "calibration of S41 complete" in rest.stdout
     # python-can's own logger on the channel, as the served rig says to watch it
     logged = tmp_path / "trial.asc"
@@ -192,10 +205,10 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     )
     try:
         checked = _resuming(served, "rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
-        assert checked.returncode == 0, checked.stdout[-3000:] + checked.stderr[-3000:]
+        assert checked.returncode == 0, served.why(checked)
         assert "held" in checked.stdout and "acknowledged" in checked.stdout
         trial = _resuming(served, "run", *common, "--condition", "pd", *served.wiring())
-        assert trial.returncode == 0, trial.stdout[-3000:] + trial.stderr[-3000:]
+        assert trial.returncode == 0, served.why(trial)
     finally:
         logger.send_signal(signal.SIGINT)
         logger.communicate(timeout=15)
