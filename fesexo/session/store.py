@@ -37,6 +37,10 @@ _STEP_GROUPS = {
     "recruitment": "calibration/recruitment",
     "torque-map": "calibration/torque_map",
 }
+# what an unfinished run of a step has measured so far, kept outside /calibration (which holds only
+# finished steps, and is what a shared calibration copies)
+IN_PROGRESS = "calibration_in_progress"
+RECRUITMENT_IN_PROGRESS = f"{IN_PROGRESS}/recruitment"
 
 
 def _alive(pid: int) -> bool:
@@ -113,6 +117,48 @@ def _replace_group(f: h5py.File, path: str) -> h5py.Group:
     if path in f:
         del f[path]
     return f.create_group(path)
+
+
+def _write_recruitment_record(g: h5py.Group, r: RecruitmentRecord) -> None:
+    _dataset(g, "t", r.t_s, "s")
+    _dataset(g, "pw", r.pw_s, "s")
+    _dataset(g, "tau_exo", r.tau_exo_nm, "N*m")
+    _dataset(g, "theta", r.theta_rad, "rad")
+    _dataset(g, "event_kind", [e[0] for e in r.events], "")
+    _dataset(g, "event_start", [e[1] for e in r.events], "s")
+    _dataset(g, "event_duration", [e[2] for e in r.events], "s")
+    _dataset(g, "ramp_pw", r.ramp_pw_s, "s")
+    _dataset(g, "ramp_static_torque", r.ramp_static_nm, "N*m")
+    _dataset(g, "ramp_raw_torque", r.ramp_raw_nm, "N*m")
+    _write_tree(g.create_group("fit"), r.fit)
+
+
+def _read_recruitment(group: h5py.Group) -> dict[str, RecruitmentRecord]:
+    return {
+        m: RecruitmentRecord(
+            g["t"][()],
+            g["pw"][()],
+            g["tau_exo"][()],
+            g["theta"][()],
+            [
+                (_text(k), float(a), float(d))
+                for k, a, d in zip(
+                    g["event_kind"][()], g["event_start"][()], g["event_duration"][()], strict=True
+                )
+            ],
+            g["ramp_pw"][()],
+            g["ramp_static_torque"][()],
+            g["ramp_raw_torque"][()],
+            _read_tree(g["fit"]),
+        )
+        for m, g in group.items()
+        if isinstance(g, h5py.Group)
+    }
+
+
+def _delete_in_progress(f: h5py.File) -> None:
+    if IN_PROGRESS in f:
+        del f[IN_PROGRESS]
 
 
 def _write_tree(group: h5py.Group, values: dict[str, Any]) -> None:
@@ -587,27 +633,13 @@ class Session:
         """Every muscle's recruitment sequence and analysis as recorded (see ``recruitment_fits`` for the
         curves alone)."""
         with self._read() as f:
-            group = _step(f, "recruitment")
-            return {
-                m: RecruitmentRecord(
-                    g["t"][()],
-                    g["pw"][()],
-                    g["tau_exo"][()],
-                    g["theta"][()],
-                    [
-                        (_text(k), float(a), float(d))
-                        for k, a, d in zip(
-                            g["event_kind"][()], g["event_start"][()], g["event_duration"][()], strict=True
-                        )
-                    ],
-                    g["ramp_pw"][()],
-                    g["ramp_static_torque"][()],
-                    g["ramp_raw_torque"][()],
-                    _read_tree(g["fit"]),
-                )
-                for m, g in group.items()
-                if isinstance(g, h5py.Group)
-            }
+            return _read_recruitment(_step(f, "recruitment"))
+
+    def recruitment_in_progress(self) -> dict[str, RecruitmentRecord]:
+        """The muscles an unfinished run of the recruitment step has already measured (each kept as it
+        finished, so a stop in one muscle's sequence does not lose another's); empty if none."""
+        with self._read() as f:
+            return _read_recruitment(f[RECRUITMENT_IN_PROGRESS]) if RECRUITMENT_IN_PROGRESS in f else {}
 
     def torque_maps(self) -> dict[str, TorqueMapRecord]:
         with self._read() as f:
@@ -740,26 +772,37 @@ class Session:
         self._atomic(write)
 
     def write_recruitment(self, muscles: dict[str, RecruitmentRecord]) -> None:
-        """The recruitment step: every muscle's sequence, its ramps' analysis and its curve."""
+        """The recruitment step: every muscle's sequence, its ramps' analysis and its curve (what a run
+        of the step kept in progress goes in the same update)."""
 
         def write(f: h5py.File) -> None:
             group = _replace_group(f, _STEP_GROUPS["recruitment"])
             for muscle, r in muscles.items():
-                g = group.create_group(muscle)
-                _dataset(g, "t", r.t_s, "s")
-                _dataset(g, "pw", r.pw_s, "s")
-                _dataset(g, "tau_exo", r.tau_exo_nm, "N*m")
-                _dataset(g, "theta", r.theta_rad, "rad")
-                _dataset(g, "event_kind", [e[0] for e in r.events], "")
-                _dataset(g, "event_start", [e[1] for e in r.events], "s")
-                _dataset(g, "event_duration", [e[2] for e in r.events], "s")
-                _dataset(g, "ramp_pw", r.ramp_pw_s, "s")
-                _dataset(g, "ramp_static_torque", r.ramp_static_nm, "N*m")
-                _dataset(g, "ramp_raw_torque", r.ramp_raw_nm, "N*m")
-                _write_tree(g.create_group("fit"), r.fit)
+                _write_recruitment_record(group.create_group(muscle), r)
             group.attrs["complete"] = True
+            _delete_in_progress(f)
 
         self._atomic(write)
+
+    def keep_recruitment_in_progress(self, muscle: str, record: RecruitmentRecord) -> None:
+        """One muscle's finished sequence, before the step is: a later run of the step takes it up
+        instead of stimulating that muscle again. The step's own group is untouched (a step being
+        redone keeps its last complete result until the new one is)."""
+
+        def write(f: h5py.File) -> None:
+            group = f.require_group(RECRUITMENT_IN_PROGRESS)
+            if muscle in group:
+                del group[muscle]
+            _write_recruitment_record(group.create_group(muscle), record)
+
+        self._atomic(write)
+
+    def discard_recruitment_in_progress(self) -> None:
+        """Forget what an unfinished run of the recruitment step measured (a redo starts afresh)."""
+        with self._read() as f:
+            if RECRUITMENT_IN_PROGRESS not in f:
+                return
+        self._atomic(_delete_in_progress)
 
     def write_torque_map(self, order_rad: np.ndarray, muscles: dict[str, TorqueMapRecord]) -> None:
         """The torque-map step: the angles in the order visited, each muscle's points and its GPR."""

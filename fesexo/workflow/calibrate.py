@@ -38,7 +38,6 @@ from fesexo.hardware.connect import Wiring
 from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.sim.subject import MUSCLE_SIGN, virtual_subject
-from fesexo.loop import Recording
 from fesexo.protocol import Protocol
 from fesexo.session.store import STEPS, RecruitmentRecord, Session, TorqueMapRecord, recording
 from fesexo.trial.registry import check_controllers
@@ -152,7 +151,7 @@ def _calibrate(
                     for name in steps:
                         if name == "torque-map":  # from here on the subject's own ceilings hold
                             sup.set_subject_limits(*stimulation_ceilings(stored_curves(session)))
-                        _run_step(name, protocol, rig, sim, session, operator)
+                        _run_step(name, protocol, rig, sim, session, operator, redo)
                         keep_events()
                         result.ran.append(name)
                 sup.release()
@@ -312,13 +311,31 @@ def _pulse_width_range(
 
 
 def _recruitment_step(
-    protocol: Protocol, rig: ArmedRig, sim: SimulatedRig | None, store: Session, operator: Operator
+    protocol: Protocol,
+    rig: ArmedRig,
+    sim: SimulatedRig | None,
+    store: Session,
+    operator: Operator,
+    redo: bool,
 ) -> None:
     operator.step(4, 5, "recruitment curves (deconvolved ramps)")
     s = protocol.calibration.recruitment
+    if redo:
+        store.discard_recruitment_in_progress()
+    kept = store.recruitment_in_progress()  # muscles a stopped run of this step finished
+    records: dict[str, RecruitmentRecord] = {}
     analyses: dict[str, SequenceAnalysis] = {}
-    raw: dict[str, tuple[Recording, np.ndarray, list[tuple[str, float, float]]]] = {}
     for muscle in s.muscles:
+        if muscle in kept:
+            operator.say(
+                f"{muscle}: keeping its sequence from the run of this step that stopped (redo the step "
+                "to measure it again)"
+            )
+            records[muscle] = r = kept[muscle]
+            analyses[muscle] = SequenceAnalysis(
+                RecruitmentCurve.from_dict(r.fit), r.ramp_pw_s, r.ramp_static_nm, r.ramp_raw_nm
+            )
+            continue
         rig.move(s.hold_angle_rad[muscle], protocol.calibration.gravity.move_s)
         pw_min, pw_max = _pulse_width_range(protocol, muscle, rig, sim, operator)
 
@@ -331,7 +348,7 @@ def _recruitment_step(
         rec = seq.recording
         pw = rec.pw_biceps if muscle == "biceps" else rec.pw_triceps
         events = [(e.kind, e.start_s, e.duration_s) for e in seq.events]
-        analyses[muscle] = analyse_sequence(
+        a = analyses[muscle] = analyse_sequence(
             rec.t,
             pw,
             rec.tau_exo,
@@ -342,7 +359,12 @@ def _recruitment_step(
             protocol.rig.stimulator.current_a[muscle],
             s,
         )
-        raw[muscle] = (rec, pw, events)
+        records[muscle] = RecruitmentRecord(
+            rec.t, pw, rec.tau_exo, rec.theta, events, a.ramp_pw_s, a.ramp_static_nm, a.ramp_raw_nm,
+            a.curve.to_dict(),
+        )  # fmt: skip
+        if len(records) < len(s.muscles):  # a stop in the next muscle's sequence does not lose this one
+            store.keep_recruitment_in_progress(muscle, records[muscle])
     rows = []
     for muscle, a in analyses.items():
         c = a.curve
@@ -359,14 +381,6 @@ def _recruitment_step(
         store.path.with_name(f"{store.subject_id}-recruitment.png"),
         lambda p: figures.recruitment_figure(p, analyses),
     )
-
-    records = {}
-    for muscle, a in analyses.items():
-        rec, pw, events = raw[muscle]
-        records[muscle] = RecruitmentRecord(
-            rec.t, pw, rec.tau_exo, rec.theta, events, a.ramp_pw_s, a.ramp_static_nm, a.ramp_raw_nm,
-            a.curve.to_dict(),
-        )  # fmt: skip
     store.write_recruitment(records)
     operator.say(f"recruitment curves saved (plot: {figure.name})", "good")
 
@@ -435,10 +449,11 @@ def _run_step(
     sim: SimulatedRig | None,
     store: Session,
     operator: Operator,
+    redo: bool,
 ) -> None:
     if name == "gravity":
         _gravity_step(protocol, rig, store, operator)
     elif name == "recruitment":
-        _recruitment_step(protocol, rig, sim, store, operator)
+        _recruitment_step(protocol, rig, sim, store, operator, redo)
     else:
         _torque_map_step(protocol, rig, store, stored_curves(store), operator)

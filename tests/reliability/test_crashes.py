@@ -48,7 +48,8 @@ def _digest(item: h5py.Group | h5py.Dataset) -> str:
 
 
 def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
-    """Finished things in the file: name -> (status, digest)."""
+    """Finished things in the file: name -> (status, digest). A muscle's recruitment sequence is
+    finished before its step is: kept in progress, then in the step, the same either way."""
     if not path.exists():
         return {}
     with h5py.File(path, "r") as f:  # plain h5py, as any reader
@@ -56,6 +57,9 @@ def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
         for g in STEP_GROUPS:
             if g in f and f[g].attrs.get("complete", False):
                 out[g] = ("complete", _digest(f[g]))
+        for where in ("calibration_in_progress/recruitment", "calibration/recruitment"):
+            for muscle, g in f.get(where, {}).items():
+                out[f"recruitment/{muscle}"] = ("finished", _digest(g))
         for name, trial in f.get("trials", {}).items():
             out[f"trials/{name}"] = (str(trial.attrs["status"]), _digest(trial))
         return out

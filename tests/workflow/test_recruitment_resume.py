@@ -1,0 +1,108 @@
+"""A recruitment step stopped in one muscle's sequence keeps the muscles it finished: a rerun takes
+them up instead of stimulating them again, and a redo that stops keeps the last complete step."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from fesexo.errors import OperatorStop
+from fesexo.protocol import Protocol
+from fesexo.session.store import RecruitmentRecord, Session
+from fesexo.workflow.calibrate import calibrate
+from fesexo.workflow.operator import Progress, Unattended
+from tests.quick import QUICK
+
+pytestmark = pytest.mark.slow
+
+
+class Watching(Unattended):
+    """An unattended operator who notes each sequence the rig runs, and presses stop halfway through
+    ``stop_in``'s (if given)."""
+
+    def __init__(self, stop_in: str | None = None) -> None:
+        super().__init__()
+        self.stop_in = stop_in
+        self.sequences: list[str] = []
+
+    @contextmanager
+    def progress(self, description: str) -> Iterator[Progress]:
+        self.sequences.append(description)
+
+        def report(fraction: float) -> None:
+            if self.stop_in is not None and description.startswith(f"{self.stop_in}:") and fraction > 0.4:
+                raise OperatorStop("the operator pressed stop", hint="rerun to resume")
+
+        yield report
+
+    def measured(self, muscle: str) -> bool:
+        return any(d.startswith(f"{muscle}: conditioning") for d in self.sequences)
+
+
+def _same(a: RecruitmentRecord, b: RecruitmentRecord) -> bool:
+    arrays = ("t_s", "pw_s", "tau_exo_nm", "theta_rad", "ramp_pw_s", "ramp_static_nm", "ramp_raw_nm")
+    return (
+        all(np.array_equal(getattr(a, n), getattr(b, n)) for n in arrays)
+        and a.events == b.events
+        and a.fit == b.fit
+    )
+
+
+@pytest.fixture
+def quick(protocol: Protocol) -> Protocol:
+    return protocol.derive(QUICK)
+
+
+def test_a_recruitment_stopped_in_triceps_keeps_biceps_and_the_rerun_measures_only_triceps(
+    quick: Protocol, tmp_path: Path
+) -> None:
+    path = tmp_path / "R01.h5"
+    calibrate(path, "R01", quick, Unattended(), step="gravity")
+    stopping = Watching(stop_in="triceps")
+    with pytest.raises(OperatorStop):
+        calibrate(path, "R01", quick, stopping)
+    assert stopping.measured("biceps") and stopping.measured("triceps")
+    session = Session.open(path, "R01")
+    assert session.steps_done() == ["zero", "gravity"]  # the step itself is not done
+    kept = session.recruitment_in_progress()
+    assert list(kept) == ["biceps"]  # the muscle it finished, not the one it stopped in
+    with h5py.File(path, "r") as f:  # plain h5py sees where it is kept, and no half step
+        assert "calibration/recruitment" not in f
+        assert "calibration_in_progress/recruitment/biceps/tau_exo" in f
+
+    rerun = Watching()
+    result = calibrate(path, "R01", quick, rerun)
+    assert result.ran == ["recruitment", "torque-map"] and result.remaining == []
+    assert not rerun.measured("biceps") and rerun.measured("triceps")  # biceps is not stimulated again
+    assert any("biceps: keeping its sequence" in text for _, text in rerun.said)
+    final = Session.open(path, "R01").recruitment()
+    assert list(final) == ["biceps", "triceps"]
+    assert _same(final["biceps"], kept["biceps"])  # the step holds biceps's sequence as it was measured
+    assert final["triceps"].fit["pw_max_s"] > final["triceps"].fit["pw_min_s"] > 0.0
+    with h5py.File(path, "r") as f:
+        assert "calibration_in_progress" not in f  # taken up by the finished step
+
+
+def test_a_redo_stopped_midway_keeps_the_last_complete_step_and_the_next_redo_measures_afresh(
+    quick: Protocol, tmp_path: Path
+) -> None:
+    path = tmp_path / "R02.h5"
+    calibrate(path, "R02", quick, Unattended(), step="gravity")
+    calibrate(path, "R02", quick, Unattended(), step="recruitment")
+    complete = Session.open(path, "R02").recruitment()
+    with pytest.raises(OperatorStop):
+        calibrate(path, "R02", quick, Watching(stop_in="triceps"), step="recruitment", redo=True)
+    session = Session.open(path, "R02")
+    assert "recruitment" in session.steps_done()  # the last complete step is never lost to a redo
+    assert all(_same(session.recruitment()[m], complete[m]) for m in complete)
+    assert list(session.recruitment_in_progress()) == ["biceps"]
+
+    redo = Watching()
+    calibrate(path, "R02", quick, redo, step="recruitment", redo=True)
+    assert redo.measured("biceps") and redo.measured("triceps")  # a redo measures every muscle again
+    assert Session.open(path, "R02").recruitment_in_progress() == {}
