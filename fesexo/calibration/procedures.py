@@ -5,6 +5,7 @@ into models. Everything passes through the supervisor via the control loop.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -401,19 +402,44 @@ def measure_torque_map(
     rng: np.random.Generator,
     progress: Progress = _no_progress,
     expected_activation: ActivationModel | None = None,
+    resume: TorqueMapPoints | None = None,
+    visited: Callable[[TorqueMapPoints], None] | None = None,
 ) -> TorqueMapPoints:
     """Max torque per angle and muscle: the extra holding torque over the second half of the hold at
     pw_max, divided by the activation the muscle's own calibrated dynamics predict there (so the
     hold need not wait for the last percent of the rise, and the muscle tires less). Each muscle's
     ramp rises from its pw_min (no torque below it, and never a pulse width the stimulator cannot
-    deliver) to its pw_max; ``pw_range_s`` gives (pw_min, pw_max) per muscle."""
+    deliver) to its pw_max; ``pw_range_s`` gives (pw_min, pw_max) per muscle.
+
+    ``resume``: the points of the first visits of a stopped run (``rng`` seeded as it was), taken as
+    measured; ``visited`` is given the points so far after each visit but the last (to keep them)."""
     order: list[float] = []
     theta: dict[str, list[float]] = {m: [] for m in pw_range_s}
     torque: dict[str, list[float]] = {m: [] for m in pw_range_s}
     total = s.passes * len(s.angles_rad)
+    kept = 0 if resume is None else len(resume.order_rad)
+    if resume is not None:
+        if kept >= total or any(len(resume.theta_rad.get(m, ())) != kept for m in pw_range_s):
+            raise CalibrationError(
+                f"the torque map's kept points ({kept} visits) do not fit this map of {total}",
+                hint="redo the step: fesexo calibrate --step torque-map --redo",
+            )
+        order = list(resume.order_rad)
+        theta = {m: list(resume.theta_rad[m]) for m in pw_range_s}
+        torque = {m: list(resume.max_torque_nm[m]) for m in pw_range_s}
     rig.rest(s.rest_before_s)
+    visit = 0
     for _ in range(s.passes):
         for angle in rng.permutation(np.array(s.angles_rad)):
+            visit += 1
+            if visit <= kept:  # measured before the stop: the same draw of the order, not run again
+                if not math.isclose(order[visit - 1], float(angle), abs_tol=1e-12):
+                    raise CalibrationError(
+                        f"the torque map's kept visit {visit} was at {math.degrees(order[visit - 1]):.1f}°, "
+                        f"not the {math.degrees(float(angle)):.1f}° this subject's order visits",
+                        hint="redo the step: fesexo calibrate --step torque-map --redo",
+                    )
+                continue
             order.append(float(angle))
             rig.new_measurement()
             rig.move(float(angle), s.move_s)
@@ -448,5 +474,8 @@ def measure_torque_map(
                 theta[muscle].append(float(np.mean(rec.theta[rec.t >= start])))
                 torque[muscle].append(signs[muscle] * magnitude)
                 rig.rest(s.rest_s)
+            if visited is not None and visit < total:
+                visited(TorqueMapPoints(list(order), {m: list(v) for m, v in theta.items()},
+                                        {m: list(v) for m, v in torque.items()}))  # fmt: skip
             progress(len(order) / total)
     return TorqueMapPoints(order, theta, torque)

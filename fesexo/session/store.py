@@ -40,7 +40,10 @@ _STEP_GROUPS = {
 # what an unfinished run of a step has measured so far, kept outside /calibration (which holds only
 # finished steps, and is what a shared calibration copies)
 IN_PROGRESS = "calibration_in_progress"
-RECRUITMENT_IN_PROGRESS = f"{IN_PROGRESS}/recruitment"
+_IN_PROGRESS_GROUPS = {
+    "recruitment": f"{IN_PROGRESS}/recruitment",
+    "torque-map": f"{IN_PROGRESS}/torque_map",
+}
 
 
 def _alive(pid: int) -> bool:
@@ -156,8 +159,11 @@ def _read_recruitment(group: h5py.Group) -> dict[str, RecruitmentRecord]:
     }
 
 
-def _delete_in_progress(f: h5py.File) -> None:
-    if IN_PROGRESS in f:
+def _delete(f: h5py.File, path: str) -> None:
+    """Remove ``path``, and the in-progress group once it holds nothing more."""
+    if path in f:
+        del f[path]
+    if IN_PROGRESS in f and not len(f[IN_PROGRESS]):
         del f[IN_PROGRESS]
 
 
@@ -639,7 +645,8 @@ class Session:
         """The muscles an unfinished run of the recruitment step has already measured (each kept as it
         finished, so a stop in one muscle's sequence does not lose another's); empty if none."""
         with self._read() as f:
-            return _read_recruitment(f[RECRUITMENT_IN_PROGRESS]) if RECRUITMENT_IN_PROGRESS in f else {}
+            where = _IN_PROGRESS_GROUPS["recruitment"]
+            return _read_recruitment(f[where]) if where in f else {}
 
     def torque_maps(self) -> dict[str, TorqueMapRecord]:
         with self._read() as f:
@@ -780,7 +787,7 @@ class Session:
             for muscle, r in muscles.items():
                 _write_recruitment_record(group.create_group(muscle), r)
             group.attrs["complete"] = True
-            _delete_in_progress(f)
+            _delete(f, IN_PROGRESS)  # this step's, and a torque map's measured with the curves it replaces
 
         self._atomic(write)
 
@@ -790,19 +797,53 @@ class Session:
         redone keeps its last complete result until the new one is)."""
 
         def write(f: h5py.File) -> None:
-            group = f.require_group(RECRUITMENT_IN_PROGRESS)
+            group = f.require_group(_IN_PROGRESS_GROUPS["recruitment"])
             if muscle in group:
                 del group[muscle]
             _write_recruitment_record(group.create_group(muscle), record)
 
         self._atomic(write)
 
-    def discard_recruitment_in_progress(self) -> None:
-        """Forget what an unfinished run of the recruitment step measured (a redo starts afresh)."""
+    def keep_torque_map_in_progress(
+        self, order_rad: list[float], theta_rad: dict[str, list[float]], max_torque_nm: dict[str, list[float]]
+    ) -> None:
+        """The torque map's points of the visits done so far, before the step is: a later run of the
+        step takes them up instead of contracting the muscles at those angles again."""
+
+        def write(f: h5py.File) -> None:
+            group = _replace_group(f, _IN_PROGRESS_GROUPS["torque-map"])
+            _dataset(group, "order", order_rad, "rad")
+            for muscle in theta_rad:
+                g = group.create_group(muscle)
+                _dataset(g, "theta", theta_rad[muscle], "rad")
+                _dataset(g, "max_torque", max_torque_nm[muscle], "N*m")
+
+        self._atomic(write)
+
+    def torque_map_in_progress(
+        self,
+    ) -> tuple[list[float], dict[str, list[float]], dict[str, list[float]]] | None:
+        """(order, theta, max torque per muscle) of the visits an unfinished run of the torque-map step
+        has done; None if none."""
         with self._read() as f:
-            if RECRUITMENT_IN_PROGRESS not in f:
+            where = _IN_PROGRESS_GROUPS["torque-map"]
+            if where not in f:
+                return None
+            group = f[where]
+            muscles = [m for m in group if isinstance(group[m], h5py.Group)]
+            return (
+                [float(x) for x in group["order"][()]],
+                {m: [float(x) for x in group[m]["theta"][()]] for m in muscles},
+                {m: [float(x) for x in group[m]["max_torque"][()]] for m in muscles},
+            )
+
+    def discard_in_progress(self, step: str) -> None:
+        """Forget what an unfinished run of ``step`` measured (a redo starts afresh)."""
+        where = _IN_PROGRESS_GROUPS[step]
+        with self._read() as f:
+            if where not in f:
                 return
-        self._atomic(_delete_in_progress)
+        self._atomic(lambda f: _delete(f, where))
 
     def write_torque_map(self, order_rad: np.ndarray, muscles: dict[str, TorqueMapRecord]) -> None:
         """The torque-map step: the angles in the order visited, each muscle's points and its GPR."""
@@ -816,6 +857,7 @@ class Session:
                 _dataset(g, "max_torque", r.max_torque_nm, "N*m")
                 _write_tree(g.create_group("fit"), r.fit)
             group.attrs["complete"] = True
+            _delete(f, _IN_PROGRESS_GROUPS["torque-map"])
 
         self._atomic(write)
 

@@ -20,6 +20,7 @@ from fesexo.calibration.gravity import GravityModel
 from fesexo.calibration.procedures import (
     ArmedRig,
     RecruitmentSequence,
+    TorqueMapPoints,
     measure_gravity,
     measure_torque_map,
     run_recruitment_sequence,
@@ -321,7 +322,7 @@ def _recruitment_step(
     operator.step(4, 5, "recruitment curves (deconvolved ramps)")
     s = protocol.calibration.recruitment
     if redo:
-        store.discard_recruitment_in_progress()
+        store.discard_in_progress("recruitment")
     kept = store.recruitment_in_progress()  # muscles a stopped run of this step finished
     records: dict[str, RecruitmentRecord] = {}
     analyses: dict[str, SequenceAnalysis] = {}
@@ -386,12 +387,31 @@ def _recruitment_step(
 
 
 def _torque_map_step(
-    protocol: Protocol, rig: ArmedRig, store: Session, curves: dict[str, RecruitmentCurve], operator: Operator
+    protocol: Protocol,
+    rig: ArmedRig,
+    store: Session,
+    curves: dict[str, RecruitmentCurve],
+    operator: Operator,
+    redo: bool,
 ) -> None:
     operator.step(5, 5, "maximum-torque map (Gaussian-process regression)")
     s = protocol.calibration.torque_map
     seed = int.from_bytes(store.subject_id.encode()[:8].ljust(8, b"\0"), "little") ^ protocol.rig.cohort_seed
     rng = np.random.default_rng(seed)
+    if redo:
+        store.discard_in_progress("torque-map")
+    kept = store.torque_map_in_progress()  # the visits a stopped run of this step finished
+    resume = None if kept is None else TorqueMapPoints(*kept)
+    if resume is not None:
+        visits = s.passes * len(s.angles_rad)
+        operator.say(
+            f"keeping the first {len(resume.order_rad)} of {visits} visits from the run of this step "
+            "that stopped (redo the step to measure them again)"
+        )
+
+    def keep(points: TorqueMapPoints) -> None:  # a stop at a later angle does not lose these
+        store.keep_torque_map_in_progress(points.order_rad, points.theta_rad, points.max_torque_nm)
+
     points = _with_progress(
         operator,
         f"{len(s.angles_rad)} angles × {s.passes} passes, both muscles",
@@ -404,6 +424,8 @@ def _torque_map_step(
             rng,
             p,
             lambda m, pw, dt: curves[m].activation_response(pw, dt),
+            resume,
+            keep,
         ),
     )
     maps = {
@@ -456,4 +478,4 @@ def _run_step(
     elif name == "recruitment":
         _recruitment_step(protocol, rig, sim, store, operator, redo)
     else:
-        _torque_map_step(protocol, rig, store, stored_curves(store), operator)
+        _torque_map_step(protocol, rig, store, stored_curves(store), operator, redo)

@@ -48,8 +48,9 @@ def _digest(item: h5py.Group | h5py.Dataset) -> str:
 
 
 def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
-    """Finished things in the file: name -> (status, digest). A muscle's recruitment sequence is
-    finished before its step is: kept in progress, then in the step, the same either way."""
+    """Finished things in the file: name -> (status, digest). A muscle's recruitment sequence and a
+    torque-map visit are finished before their step is: kept in progress, then in the step, the same
+    either way."""
     if not path.exists():
         return {}
     with h5py.File(path, "r") as f:  # plain h5py, as any reader
@@ -60,6 +61,13 @@ def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
         for where in ("calibration_in_progress/recruitment", "calibration/recruitment"):
             for muscle, g in f.get(where, {}).items():
                 out[f"recruitment/{muscle}"] = ("finished", _digest(g))
+        for where in ("calibration_in_progress/torque_map", "calibration/torque_map"):
+            if where in f:
+                g = f[where]
+                muscles = sorted(m for m in g if isinstance(g[m], h5py.Group))
+                for i, angle in enumerate(g["order"][()]):
+                    point = np.array([angle, *(g[m][k][i] for m in muscles for k in ("theta", "max_torque"))])
+                    out[f"torque-map visit {i + 1}"] = ("finished", point.tobytes().hex())
         for name, trial in f.get("trials", {}).items():
             out[f"trials/{name}"] = (str(trial.attrs["status"]), _digest(trial))
         return out

@@ -1,5 +1,7 @@
-"""A recruitment step stopped in one muscle's sequence keeps the muscles it finished: a rerun takes
-them up instead of stimulating them again, and a redo that stops keeps the last complete step."""
+"""A calibration step stopped partway keeps what it finished: a recruitment stopped in one muscle's
+sequence keeps the muscles it finished, a torque map stopped at an angle keeps the visits before it;
+a rerun takes them up instead of stimulating again, and a redo that stops keeps the last complete
+step."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from fesexo.errors import OperatorStop
+from fesexo.errors import CalibrationError, OperatorStop
 from fesexo.protocol import Protocol
 from fesexo.session.store import RecruitmentRecord, Session
 from fesexo.workflow.calibrate import calibrate
@@ -25,17 +27,20 @@ class Watching(Unattended):
     """An unattended operator who notes each sequence the rig runs, and presses stop halfway through
     ``stop_in``'s (if given)."""
 
-    def __init__(self, stop_in: str | None = None) -> None:
+    def __init__(self, stop_in: str | None = None, after: float = 0.4) -> None:
         super().__init__()
-        self.stop_in = stop_in
+        self.stop_in, self.after = stop_in, after
         self.sequences: list[str] = []
+        self.reports: list[float] = []  # the fractions done the last sequence reported
 
     @contextmanager
     def progress(self, description: str) -> Iterator[Progress]:
         self.sequences.append(description)
+        self.reports = []
 
         def report(fraction: float) -> None:
-            if self.stop_in is not None and description.startswith(f"{self.stop_in}:") and fraction > 0.4:
+            self.reports.append(fraction)
+            if self.stop_in is not None and description.startswith(self.stop_in) and fraction > self.after:
                 raise OperatorStop("the operator pressed stop", hint="rerun to resume")
 
         yield report
@@ -63,7 +68,7 @@ def test_a_recruitment_stopped_in_triceps_keeps_biceps_and_the_rerun_measures_on
 ) -> None:
     path = tmp_path / "R01.h5"
     calibrate(path, "R01", quick, Unattended(), step="gravity")
-    stopping = Watching(stop_in="triceps")
+    stopping = Watching(stop_in="triceps:")
     with pytest.raises(OperatorStop):
         calibrate(path, "R01", quick, stopping)
     assert stopping.measured("biceps") and stopping.measured("triceps")
@@ -96,7 +101,7 @@ def test_a_redo_stopped_midway_keeps_the_last_complete_step_and_the_next_redo_me
     calibrate(path, "R02", quick, Unattended(), step="recruitment")
     complete = Session.open(path, "R02").recruitment()
     with pytest.raises(OperatorStop):
-        calibrate(path, "R02", quick, Watching(stop_in="triceps"), step="recruitment", redo=True)
+        calibrate(path, "R02", quick, Watching(stop_in="triceps:"), step="recruitment", redo=True)
     session = Session.open(path, "R02")
     assert "recruitment" in session.steps_done()  # the last complete step is never lost to a redo
     assert all(_same(session.recruitment()[m], complete[m]) for m in complete)
@@ -106,3 +111,58 @@ def test_a_redo_stopped_midway_keeps_the_last_complete_step_and_the_next_redo_me
     calibrate(path, "R02", quick, redo, step="recruitment", redo=True)
     assert redo.measured("biceps") and redo.measured("triceps")  # a redo measures every muscle again
     assert Session.open(path, "R02").recruitment_in_progress() == {}
+
+
+def test_a_torque_map_stopped_after_two_visits_keeps_them_and_the_rerun_makes_only_the_others(
+    quick: Protocol, tmp_path: Path
+) -> None:
+    path = tmp_path / "R03.h5"
+    calibrate(path, "R03", quick, Unattended(), step="gravity")
+    calibrate(path, "R03", quick, Unattended(), step="recruitment")
+    visits = len(quick.calibration.torque_map.angles_rad) * quick.calibration.torque_map.passes
+    with pytest.raises(OperatorStop):  # stopped as the second visit ends
+        calibrate(path, "R03", quick, Watching(stop_in="4 angles", after=1.5 / visits))
+    session = Session.open(path, "R03")
+    assert "torque-map" not in session.steps_done()
+    kept = session.torque_map_in_progress()
+    assert kept is not None
+    order, theta, torque = kept
+    assert len(order) == 2 and all(len(theta[m]) == len(torque[m]) == 2 for m in ("biceps", "triceps"))
+
+    rerun = Watching()
+    calibrate(path, "R03", quick, rerun)
+    assert any("keeping the first 2 of 4 visits" in text for _, text in rerun.said)
+    assert rerun.reports == [3 / visits, 4 / visits]  # only the visits not yet done were run
+    maps = Session.open(path, "R03").torque_maps()
+    for m in ("biceps", "triceps"):
+        assert len(maps[m].theta_rad) == visits
+        assert list(maps[m].theta_rad[:2]) == theta[m] and list(maps[m].max_torque_nm[:2]) == torque[m]
+    with h5py.File(path, "r") as f:
+        assert list(f["calibration/torque_map/order"][:2]) == order
+        assert "calibration_in_progress" not in f
+
+
+def test_kept_torque_map_visits_that_do_not_fit_are_refused_and_new_recruitment_curves_discard_them(
+    quick: Protocol, tmp_path: Path
+) -> None:
+    path = tmp_path / "R04.h5"
+    calibrate(path, "R04", quick, Unattended(), step="gravity")
+    calibrate(path, "R04", quick, Unattended(), step="recruitment")
+    with pytest.raises(OperatorStop):
+        calibrate(path, "R04", quick, Watching(stop_in="4 angles", after=0.3))
+    session = Session.open(path, "R04")
+    kept = session.torque_map_in_progress()
+    assert kept is not None
+    order, theta, torque = kept
+    # kept visits this subject's order would not have made (another protocol's, a damaged file)
+    session.keep_torque_map_in_progress([order[0] + 0.1, *order[1:]], theta, torque)
+    with pytest.raises(CalibrationError, match="kept visit 1 was at") as refused:
+        calibrate(path, "R04", quick, Unattended())
+    assert "--step torque-map --redo" in refused.value.hint
+    # curves measured again: a torque map's visits at the old curves' pulse widths are void
+    calibrate(path, "R04", quick, Unattended(), step="recruitment", redo=True)
+    assert Session.open(path, "R04").torque_map_in_progress() is None
+    rerun = Watching()
+    calibrate(path, "R04", quick, rerun)
+    visits = len(quick.calibration.torque_map.angles_rad) * quick.calibration.torque_map.passes
+    assert rerun.reports == [(i + 1) / visits for i in range(visits)]
