@@ -5,6 +5,7 @@ step."""
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from fesexo.errors import CalibrationError, OperatorStop
-from fesexo.protocol import Protocol
+from fesexo.protocol import Protocol, load_protocol
 from fesexo.session.store import RecruitmentRecord, Session
 from fesexo.workflow.calibrate import calibrate
 from fesexo.workflow.operator import Progress, Unattended
@@ -58,9 +59,27 @@ def _same(a: RecruitmentRecord, b: RecruitmentRecord) -> bool:
     )
 
 
+@pytest.fixture(scope="module")
+def quick() -> Protocol:
+    return load_protocol().derive(QUICK)
+
+
+@pytest.fixture(scope="module")
+def recruited_file(quick: Protocol, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Subject R02's session with its zero, gravity and recruitment steps done."""
+    path = tmp_path_factory.mktemp("recruited") / "R02.h5"
+    calibrate(path, "R02", quick, Unattended(), step="recruitment")
+    return path
+
+
 @pytest.fixture
-def quick(protocol: Protocol) -> Protocol:
-    return protocol.derive(QUICK)
+def recruited(recruited_file: Path, tmp_path: Path) -> Path:
+    """A copy of it of this test's own."""
+    return Path(shutil.copy(recruited_file, tmp_path / recruited_file.name))
+
+
+def _visits(p: Protocol) -> int:
+    return len(p.calibration.torque_map.angles_rad) * p.calibration.torque_map.passes
 
 
 def test_a_recruitment_stopped_in_triceps_keeps_biceps_and_the_rerun_measures_only_triceps(
@@ -94,11 +113,9 @@ def test_a_recruitment_stopped_in_triceps_keeps_biceps_and_the_rerun_measures_on
 
 
 def test_a_redo_stopped_midway_keeps_the_last_complete_step_and_the_next_redo_measures_afresh(
-    quick: Protocol, tmp_path: Path
+    quick: Protocol, recruited: Path
 ) -> None:
-    path = tmp_path / "R02.h5"
-    calibrate(path, "R02", quick, Unattended(), step="gravity")
-    calibrate(path, "R02", quick, Unattended(), step="recruitment")
+    path = recruited
     complete = Session.open(path, "R02").recruitment()
     with pytest.raises(OperatorStop):
         calibrate(path, "R02", quick, Watching(stop_in="triceps:"), step="recruitment", redo=True)
@@ -114,15 +131,12 @@ def test_a_redo_stopped_midway_keeps_the_last_complete_step_and_the_next_redo_me
 
 
 def test_a_torque_map_stopped_after_two_visits_keeps_them_and_the_rerun_makes_only_the_others(
-    quick: Protocol, tmp_path: Path
+    quick: Protocol, recruited: Path
 ) -> None:
-    path = tmp_path / "R03.h5"
-    calibrate(path, "R03", quick, Unattended(), step="gravity")
-    calibrate(path, "R03", quick, Unattended(), step="recruitment")
-    visits = len(quick.calibration.torque_map.angles_rad) * quick.calibration.torque_map.passes
+    path, visits = recruited, _visits(quick)
     with pytest.raises(OperatorStop):  # stopped as the second visit ends
-        calibrate(path, "R03", quick, Watching(stop_in="4 angles", after=1.5 / visits))
-    session = Session.open(path, "R03")
+        calibrate(path, "R02", quick, Watching(stop_in="4 angles", after=1.5 / visits))
+    session = Session.open(path, "R02")
     assert "torque-map" not in session.steps_done()
     kept = session.torque_map_in_progress()
     assert kept is not None
@@ -130,10 +144,10 @@ def test_a_torque_map_stopped_after_two_visits_keeps_them_and_the_rerun_makes_on
     assert len(order) == 2 and all(len(theta[m]) == len(torque[m]) == 2 for m in ("biceps", "triceps"))
 
     rerun = Watching()
-    calibrate(path, "R03", quick, rerun)
+    calibrate(path, "R02", quick, rerun)
     assert any("keeping the first 2 of 4 visits" in text for _, text in rerun.said)
     assert rerun.reports == [3 / visits, 4 / visits]  # only the visits not yet done were run
-    maps = Session.open(path, "R03").torque_maps()
+    maps = Session.open(path, "R02").torque_maps()
     for m in ("biceps", "triceps"):
         assert len(maps[m].theta_rad) == visits
         assert list(maps[m].theta_rad[:2]) == theta[m] and list(maps[m].max_torque_nm[:2]) == torque[m]
@@ -143,26 +157,23 @@ def test_a_torque_map_stopped_after_two_visits_keeps_them_and_the_rerun_makes_on
 
 
 def test_kept_torque_map_visits_that_do_not_fit_are_refused_and_new_recruitment_curves_discard_them(
-    quick: Protocol, tmp_path: Path
+    quick: Protocol, recruited: Path
 ) -> None:
-    path = tmp_path / "R04.h5"
-    calibrate(path, "R04", quick, Unattended(), step="gravity")
-    calibrate(path, "R04", quick, Unattended(), step="recruitment")
+    path = recruited
     with pytest.raises(OperatorStop):
-        calibrate(path, "R04", quick, Watching(stop_in="4 angles", after=0.3))
-    session = Session.open(path, "R04")
+        calibrate(path, "R02", quick, Watching(stop_in="4 angles", after=0.3))
+    session = Session.open(path, "R02")
     kept = session.torque_map_in_progress()
     assert kept is not None
     order, theta, torque = kept
     # kept visits this subject's order would not have made (another protocol's, a damaged file)
     session.keep_torque_map_in_progress([order[0] + 0.1, *order[1:]], theta, torque)
     with pytest.raises(CalibrationError, match="kept visit 1 was at") as refused:
-        calibrate(path, "R04", quick, Unattended())
+        calibrate(path, "R02", quick, Unattended())
     assert "--step torque-map --redo" in refused.value.hint
     # curves measured again: a torque map's visits at the old curves' pulse widths are void
-    calibrate(path, "R04", quick, Unattended(), step="recruitment", redo=True)
-    assert Session.open(path, "R04").torque_map_in_progress() is None
+    calibrate(path, "R02", quick, Unattended(), step="recruitment", redo=True)
+    assert Session.open(path, "R02").torque_map_in_progress() is None
     rerun = Watching()
-    calibrate(path, "R04", quick, rerun)
-    visits = len(quick.calibration.torque_map.angles_rad) * quick.calibration.torque_map.passes
-    assert rerun.reports == [(i + 1) / visits for i in range(visits)]
+    calibrate(path, "R02", quick, rerun)
+    assert rerun.reports == [(i + 1) / _visits(quick) for i in range(_visits(quick))]
