@@ -384,6 +384,12 @@ def _recruitment_step(
     )
     store.write_recruitment(records)
     operator.say(f"recruitment curves saved (plot: {figure.name})", "good")
+    if redo and "torque-map" in store.steps_done():  # its torques are scaled by the curves' activation
+        operator.say(
+            "the torque map was measured with the curves just replaced: redo it too "
+            f"(fesexo calibrate --subject {store.subject_id} --step torque-map --redo)",
+            "warning",
+        )
 
 
 def _torque_map_step(

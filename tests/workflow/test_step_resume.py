@@ -128,6 +128,17 @@ def test_a_redo_stopped_midway_keeps_the_last_complete_step_and_the_next_redo_me
     calibrate(path, "R02", quick, redo, step="recruitment", redo=True)
     assert redo.measured("biceps") and redo.measured("triceps")  # a redo measures every muscle again
     assert Session.open(path, "R02").recruitment_in_progress() == {}
+    assert not any("torque map was measured with" in text for _, text in redo.said)  # there is none yet
+
+
+def test_new_recruitment_curves_under_a_complete_torque_map_tell_the_operator_to_redo_it(
+    quick: Protocol, recruited: Path
+) -> None:
+    calibrate(recruited, "R02", quick, Unattended())  # the torque map, with these curves
+    redo = Unattended()
+    calibrate(recruited, "R02", quick, redo, step="recruitment", redo=True)
+    assert ("warning", "the torque map was measured with the curves just replaced: redo it too (fesexo "
+            "calibrate --subject R02 --step torque-map --redo)") in redo.said  # fmt: skip
 
 
 def test_a_torque_map_stopped_after_two_visits_keeps_them_and_the_rerun_makes_only_the_others(
