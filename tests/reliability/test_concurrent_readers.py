@@ -49,6 +49,10 @@ def _read_while_writing(
     file and read it all the while; the writer must succeed too."""
     path = folder / f"{subject}.h5"
     shutil.copy(calibrated[subject][1], path)
+    # the readers' first report imports and draws for seconds: done before the writer starts, it does
+    # not take the time in which the writer's updates are to be seen
+    warm = CliRunner().invoke(app, ["report", str(path), "--out", str(folder / "reports"), "--json"])
+    assert warm.exit_code == 0, warm.output
     writer = subprocess.Popen(
         [sys.executable, "-m", "fesexo", *command, "--subject", subject, "--sessions", str(folder)],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -62,12 +66,12 @@ def test_readers_see_whole_files_while_trials_are_written(
     calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
 ) -> None:
     reads, seen, path = _read_while_writing(
-        calibrated, SUBJECTS[0], tmp_path, "run", "--yes", "--trials", "4"
+        calibrated, SUBJECTS[0], tmp_path, "run", "--yes", "--trials", "6"
     )
     trials = {name for name in seen if not name.startswith("calibration/")}
     assert reads > 5 and len(trials) >= 2  # the readers ran throughout and saw trials appear
     with h5py.File(path, "r") as f:
-        assert sum(1 for t in f["trials"].values() if t.attrs["status"] == "complete") == 4
+        assert sum(1 for t in f["trials"].values() if t.attrs["status"] == "complete") == 6
 
 
 def test_readers_see_whole_files_while_a_calibration_step_is_written(
