@@ -797,10 +797,9 @@ class Session:
         redone keeps its last complete result until the new one is)."""
 
         def write(f: h5py.File) -> None:
-            group = f.require_group(_IN_PROGRESS_GROUPS["recruitment"])
-            if muscle in group:
-                del group[muscle]
-            _write_recruitment_record(group.create_group(muscle), record)
+            _write_recruitment_record(
+                _replace_group(f, f"{_IN_PROGRESS_GROUPS['recruitment']}/{muscle}"), record
+            )
 
         self._atomic(write)
 
