@@ -309,7 +309,9 @@ def test_a_host_stall_past_the_drives_command_timeout_stops_the_rig_at_once(
     calls = _break_pd_after(monkeypatch, 800, stall_once)
     stop = _pd_stopped_on_the_wall_clock(calibrated, protocol, calls, 800)
     late = re.search(r"a period (\d+) ms late: .* 100 ms command timeout", str(stop))
-    assert late and 150 <= int(late.group(1)) < 1000, str(stop)
+    # late from the period's deadline, which the stall began up to one period before: 149–150 ms
+    period_ms = 1e3 * protocol.control.loop_period_s
+    assert late and 150 - period_ms <= int(late.group(1)) < 1000, str(stop)
     # stopped in the period the stall ended (the 801st), the 800 before it kept as an aborted trial
     trial = stop.trial  # type: ignore[attr-defined]
     assert trial.status == "aborted" and len(trial.t) == 800
