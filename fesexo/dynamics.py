@@ -2,15 +2,15 @@
 
     J θ̈ = τ_exo + τ_fes − F_k tanh(k θ̇) − F_c θ̇ − M sin(θ − θ_rest) [+ τ_stops(θ, θ̇)]
 
-The same expression serves the simulator (numeric RK4 on floats), vectorized numpy code, and the
-controllers (CasADi symbols, linearization). Only the math namespace passed in differs.
+The same expression serves vectorized numpy code and the controllers (CasADi symbols,
+linearization); only the math namespace passed in differs. The simulator's compiled period
+(fesexo.hardware.sim.physics) computes it on floats, held equal to it by a test.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cached_property
 from types import SimpleNamespace
@@ -22,7 +22,6 @@ from scipy.linalg import expm
 
 FRICTION_TANH_GAIN = 10.0  # s/rad: sharpness of the smooth Coulomb friction term
 
-FloatAcceleration = Callable[[float, float, float, float], float]  # θ̈(θ, θ̇, τ_exo, τ_fes) on floats
 MATH = SimpleNamespace(sin=math.sin, tanh=math.tanh, fmax=max, fmin=min)
 NUMPY = SimpleNamespace(sin=np.sin, tanh=np.tanh, fmax=np.maximum, fmin=np.minimum)
 CASADI = SimpleNamespace(sin=ca.sin, tanh=ca.tanh, fmax=ca.fmax, fmin=ca.fmin)
@@ -53,24 +52,6 @@ class PlantParams:
     def inside_stops(self) -> PlantParams:
         """The plant where the end stops are not engaged (their torque is exactly zero there)."""
         return replace(self, stops=None)
-
-    @cached_property
-    def accelerate(self) -> FloatAcceleration:
-        """θ̈(θ, θ̇, τ_exo, τ_fes) on floats: this plant's ``acceleration``, bound once."""
-        return float_acceleration(self)
-
-    @cached_property
-    def stages(self) -> tuple[float, float, FloatAcceleration, FloatAcceleration]:
-        """(θ_min, θ_max, θ̈ inside them, θ̈ anywhere) for an integrator's stages: a stage within the end
-        stops may leave their torque out, which is exactly zero there (the same numbers, cheaper)."""
-        if self.stops is None:
-            return -math.inf, math.inf, self.accelerate, self.accelerate
-        return (
-            self.stops.theta_min_rad,
-            self.stops.theta_max_rad,
-            self.inside_stops.accelerate,
-            self.accelerate,
-        )
 
 
 def arm_inertia_kgm2(arm_mass_kg: float, circumference_m: float, length_m: float) -> float:
@@ -113,55 +94,6 @@ def acceleration(
     if p.stops is not None:
         torque = torque + stop_torque(theta, theta_dot, p.stops, xp)
     return torque / p.inertia_kgm2
-
-
-def float_acceleration(p: PlantParams) -> FloatAcceleration:
-    """``acceleration(θ, θ̇, τ_exo, τ_fes, p)`` on floats, the plant's constants bound once: the same
-    operations in the same order, so the same numbers, for the simulator's 1 kHz step (a test holds
-    the two equal)."""
-    fk, fv, gain, rest, inertia = (
-        p.friction_kinetic_nm, p.friction_viscous_nms, p.gravity_gain_nm, p.theta_rest_rad, p.inertia_kgm2
-    )  # fmt: skip
-    tanh, sin, g = math.tanh, math.sin, FRICTION_TANH_GAIN
-    stops = p.stops
-    if stops is None:
-
-        def free(theta: float, theta_dot: float, tau_exo: float, tau_fes: float) -> float:
-            return (
-                tau_exo + tau_fes - fk * tanh(g * theta_dot) - fv * theta_dot + -gain * sin(theta - rest)
-            ) / inertia
-
-        return free
-    lo, hi, k, d = stops.theta_min_rad, stops.theta_max_rad, stops.stiffness_nm_per_rad, stops.damping_nms
-
-    def stopped(theta: float, theta_dot: float, tau_exo: float, tau_fes: float) -> float:
-        torque = tau_exo + tau_fes - fk * tanh(g * theta_dot) - fv * theta_dot + -gain * sin(theta - rest)
-        over = max(theta - hi, 0.0)
-        under = min(theta - lo, 0.0)
-        return (torque + (-k * (over + under) - d * theta_dot * min(1.0, (over - under) * 1e4))) / inertia
-
-    return stopped
-
-
-def rk4_step(
-    theta: float, theta_dot: float, tau_exo: float, tau_fes: float, p: PlantParams, dt_s: float
-) -> tuple[float, float]:
-    """Advance the state by one step of classical Runge-Kutta with the torques held constant.
-
-    A stage inside the end stops leaves out their torque, which is exactly zero there: the same
-    numbers in a third of the time (the simulator takes a step every millisecond)."""
-    lo, hi, free, stopped = p.stages
-    h = 0.5 * dt_s
-    a1 = (free if lo <= theta <= hi else stopped)(theta, theta_dot, tau_exo, tau_fes)
-    v2, theta2 = theta_dot + h * a1, theta + h * theta_dot
-    a2 = (free if lo <= theta2 <= hi else stopped)(theta2, v2, tau_exo, tau_fes)
-    v3, theta3 = theta_dot + h * a2, theta + h * v2
-    a3 = (free if lo <= theta3 <= hi else stopped)(theta3, v3, tau_exo, tau_fes)
-    v4, theta4 = theta_dot + dt_s * a3, theta + dt_s * v3
-    a4 = (free if lo <= theta4 <= hi else stopped)(theta4, v4, tau_exo, tau_fes)
-    theta_next = theta + dt_s / 6.0 * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4)
-    theta_dot_next = theta_dot + dt_s / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-    return theta_next, theta_dot_next
 
 
 def state_derivative(x: np.ndarray, u: np.ndarray, p: PlantParams) -> np.ndarray:

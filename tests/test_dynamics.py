@@ -16,14 +16,14 @@ from fesexo.dynamics import (
     PlantParams,
     acceleration,
     casadi_dynamics,
-    float_acceleration,
     force_velocity,
     gravity_torque,
     linearize,
-    rk4_step,
     state_derivative,
 )
+from fesexo.hardware.sim import physics
 from fesexo.hardware.sim.body import Body
+from fesexo.hardware.sim.physics import rk4_step
 from fesexo.hardware.sim.subject import draw_subject
 
 SUBJECTS = [f"S{i:02d}" for i in range(1, 6)]
@@ -193,13 +193,27 @@ _FLOATS = st.floats(-1e3, 1e3, allow_nan=False)
 def test_the_simulators_float_acceleration_is_the_plant_expression_bit_for_bit(
     theta: float, theta_dot: float, tau_exo: float, tau_fes: float, stopped: bool
 ) -> None:
-    """The simulator's step binds the plant once (float_acceleration); it must compute exactly what
-    the one plant expression computes, or the virtual arm would drift from the model it documents."""
+    """The simulator's compiled period computes the plant on floats (leaving the stops' torque out
+    inside them); it must compute exactly what the one plant expression computes, compiled or not,
+    or the virtual arm would drift from the model it documents."""
     stops = JointStops(math.radians(-70.0), math.radians(25.0)) if stopped else None
     p = PlantParams(0.09, 2.3, math.radians(-60.0), 0.12, 0.05, stops)
-    assert float_acceleration(p)(theta, theta_dot, tau_exo, tau_fes) == acceleration(
-        theta, theta_dot, tau_exo, tau_fes, p
+    k = physics.plant_constants(p)
+    args = (
+        theta,
+        theta_dot,
+        tau_exo,
+        tau_fes,
+        p.friction_kinetic_nm,
+        p.friction_viscous_nms,
+        p.gravity_gain_nm,
+        p.theta_rest_rad,
+        p.inertia_kgm2,
+        *k[[physics.STOP_LO, physics.STOP_HI, physics.STOP_STIFFNESS, physics.STOP_DAMPING]].tolist(),
     )
+    expected = acceleration(theta, theta_dot, tau_exo, tau_fes, p)
+    assert physics.acceleration(*args) == expected
+    assert physics.acceleration.py_func(*args) == expected
 
 
 @given(st.floats(0.0, 30.0), st.floats(5.0, 20.0), st.floats(0.1, 0.5))

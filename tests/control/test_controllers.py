@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from fesexo.control.allocation import FesAllocator
 from fesexo.control.mpc import LinearMPC, VectorFunction
 from fesexo.control.pd import FesProportional, PDController
-from fesexo.dynamics import PlantParams, rk4_step
+from fesexo.dynamics import PlantParams
+from fesexo.hardware.sim.physics import rk4_step
 from fesexo.protocol import Protocol
 
 

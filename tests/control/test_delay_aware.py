@@ -16,8 +16,8 @@ from fesexo.dynamics import (
     PlantParams,
     activation_zoh,
     gravity_torque,
-    rk4_step,
 )
+from fesexo.hardware.sim.physics import rk4_step
 from fesexo.protocol import Protocol
 
 PLANT = PlantParams(0.1, 2.5, -0.7, 0.18, 0.039)

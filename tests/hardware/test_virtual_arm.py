@@ -16,9 +16,10 @@ from fesexo.errors import SafetyStop
 from fesexo.hardware import sciencemode2 as sm
 from fesexo.hardware.connect import open_devices
 from fesexo.hardware.sim.body import Body
+from fesexo.hardware.sim.physics import FULL_EXTENSION_RAD, FULL_FLEXION_RAD
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.sim.stimulator import SimulatedRehaStim2
-from fesexo.hardware.sim.subject import FULL_EXTENSION_RAD, FULL_FLEXION_RAD, draw_subject, virtual_subject
+from fesexo.hardware.sim.subject import draw_subject, virtual_subject
 from fesexo.hardware.stimulator import RehaStim2
 from fesexo.protocol import Protocol
 from fesexo.safety import supervise

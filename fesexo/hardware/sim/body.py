@@ -9,27 +9,22 @@ With ``compliance`` (docs/virtual-arm.md) the exo's link and the forearm are two
 the cuff's spring-damper: the motor, its friction and the end stops act on the link, gravity and the
 muscles on the forearm, and the drive's encoder sees the link. Without it they are one rigid body,
 the controllers' own model.
+
+The body's whole state is one float array and its constants another; a period is one call of the
+compiled fesexo.hardware.sim.physics.period. This class names that state and does what is not a
+period: sensing, resting, placing the arm, the trials' drift, recording.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Collection
 from typing import NamedTuple
 
 import numpy as np
 
-from fesexo.dynamics import (
-    FRICTION_TANH_GAIN,
-    Activation,
-    JointStops,
-    MuscleDynamics,
-    PlantParams,
-    gravity_torque,
-    rk4_step,
-    stop_torque,
-)
+from fesexo.dynamics import JointStops, activation_zoh
+from fesexo.hardware.sim import physics as ph
 from fesexo.hardware.sim.subject import FesVariabilityTruth, MuscleTruth, VirtualSubject, subject_seed
 from fesexo.protocol.schema import BODY_EFFECTS
 
@@ -48,87 +43,73 @@ class SensorReading(NamedTuple):
 
 
 class _Normals:
-    """Standard normal draws in blocks (one numpy call per block keeps the 1 kHz step cheap)."""
+    """Standard normal draws in blocks of one numpy call, taken from the end of the block; the
+    compiled period takes its draws from the same block, so the body draws one stream in one order
+    whoever draws. ``left``: the draws not taken yet, block[:left]."""
 
     def __init__(self, rng: np.random.Generator) -> None:
         self._rng = rng
-        self._block: list[float] = []
+        self.block = np.empty(0)
+        self._values: list[float] = []  # the block as Python floats, for draws taken here
+        self.left = 0
+
+    def ensure(self, count: int) -> None:
+        """At least ``count`` draws left: a new block goes before the ones left (taken after them)."""
+        left = self.left
+        if left < count:
+            self.block = np.concatenate((self._rng.standard_normal(_NOISE_BLOCK), self.block[:left]))
+            self._values = self.block.tolist()
+            self.left = _NOISE_BLOCK + left
 
     def __call__(self) -> float:
-        if not self._block:
-            self._block = self._rng.standard_normal(_NOISE_BLOCK).tolist()
-        return self._block.pop()
+        if self.left < 1:
+            self.ensure(1)
+        self.left -= 1
+        return self._values[self.left]
 
 
 class MuscleState:
-    """Activation, fatigue and noise state of one stimulated muscle."""
+    """Activation, fatigue and noise state of one stimulated muscle: its part of the body's state."""
 
     def __init__(
-        self,
-        truth: MuscleTruth,
-        dt_s: float,
-        normals: _Normals,
-        noisy: bool,
-        noise_std: float,
-        noise_time_s: float,
-        fatigue: bool,
-        variability: FesVariabilityTruth | None = None,
+        self, body: Body, index: int, truth: MuscleTruth, variability: FesVariabilityTruth | None
     ) -> None:
         self.truth = truth
+        self._s, self._k = body._s, body._k
+        self._index = index
+        self._at = ph.MUSCLE_STATE + index * ph.MUSCLE_STATE_SIZE
+        self._constants = ph.MUSCLE_CONSTANTS + index * ph.MUSCLE_CONSTANTS_SIZE
         self._variability = variability
-        self.dt_s = dt_s
-        self._normals = normals
-        self._noisy = noisy
-        self._fatigue = fatigue
-        self._fatigue_constants = (truth.fatigue_min, truth.fatigue_time_s, truth.recovery_time_s)
-        self._activation = Activation(MuscleDynamics(truth.delay_s, truth.time_to_peak_s), dt_s)
-        self.activation = 0.0
-        self.fitness = 1.0  # μ of the fatigue model, 1 = fresh
-        self.gain = 1.0  # trial-to-trial recruitment drift
-        self._noise = 0.0
-        self._noise_std = noise_std if noisy else 0.0
-        # Ornstein-Uhlenbeck step of the torque noise: decay per period, and the gain of one draw
-        self._noise_decay = dt_s / noise_time_s
-        self._noise_gain = self._noise_std * math.sqrt(2.0 * self._noise_decay)
-        self._pw_s = -1.0
-        self._current_a = -1.0
-        self._recruited = 0.0
-        self.potentiation = 0.0  # fractional twitch potentiation (fes_variability)
-        self._potentiation = (
-            (variability.potentiation_max, variability.potentiation_rise_s, variability.potentiation_decay_s)
-            if variability is not None and variability.potentiation_max > 0.0
-            else None
-        )
 
-    def recruitment(self, pw_s: float, current_a: float) -> float:
-        if pw_s != self._pw_s or current_a != self._current_a:
-            self._pw_s, self._current_a = pw_s, current_a
-            self._recruited = self.truth.recruitment(pw_s, current_a) if pw_s > 0 else 0.0
-        return self._recruited
+    def _get(self, field: int) -> float:
+        return float(self._s[self._at + field])
 
-    def step(self, pw_s: float, current_a: float, spread: float = 0.0) -> None:
-        """One period; ``spread``: recruitment the antagonist's channel adds by current spread."""
-        recruited = self.recruitment(pw_s, current_a)
-        activation = self.activation = self._activation.step(
-            min(1.0, recruited + spread) if spread else recruited
-        )
-        act = 0.0 if activation < 0.0 else 1.0 if activation > 1.0 else activation  # clamped to [0, 1]
-        dt = self.dt_s
-        if self._fatigue:
-            fitness_min, fatigue_time_s, recovery_time_s = self._fatigue_constants
-            fitness = self.fitness
-            self.fitness = fitness + dt * (
-                (fitness_min - fitness) * act / fatigue_time_s
-                + (1.0 - fitness) * (1.0 - act) / recovery_time_s
-            )
-        if self._noise_std > 0.0:
-            self._noise += -self._noise * self._noise_decay + self._noise_gain * self._normals()
-        if self._potentiation is not None:
-            potentiation_max, rise_s, decay_s = self._potentiation
-            target = potentiation_max * act
-            potentiation = self.potentiation
-            time_s = rise_s if target > potentiation else decay_s
-            self.potentiation = potentiation + dt * (target - potentiation) / time_s
+    @property
+    def activation(self) -> float:
+        return self._get(ph.ACTIVATION)
+
+    @activation.setter
+    def activation(self, value: float) -> None:
+        self._s[self._at + ph.ACTIVATION] = value
+
+    @property
+    def fitness(self) -> float:
+        """μ of the fatigue model, 1 = fresh."""
+        return self._get(ph.FITNESS)
+
+    @property
+    def gain(self) -> float:
+        """The trial-to-trial recruitment drift (1 = none)."""
+        return self._get(ph.GAIN)
+
+    @gain.setter
+    def gain(self, value: float) -> None:
+        self._s[self._at + ph.GAIN] = value
+
+    @property
+    def potentiation(self) -> float:
+        """Fractional twitch potentiation (fes_variability)."""
+        return self._get(ph.POTENTIATION)
 
     @property
     def torque_scale(self) -> float:
@@ -139,19 +120,19 @@ class MuscleState:
 
     def torque_nm(self, theta_rad: float, theta_dot_rad_s: float = 0.0) -> float:
         """Signed torque the muscle exerts now at this angle (and velocity, with fes_variability)."""
-        scale = self.fitness * self.gain * (1.0 + self._noise)
-        v = self._variability
-        if v is not None:
-            scale *= (1.0 + self.potentiation) * v.force_velocity(self.truth.sign * theta_dot_rad_s)
-        return self.truth.sign * scale * self.activation * self.truth.max_torque_nm(theta_rad)
+        return float(ph.muscle_torque(theta_rad, theta_dot_rad_s, self._s, self._k, self._index))
 
     def rest(self, duration_s: float) -> None:
         """No stimulation for a while: activation decays away and fatigue recovers (exactly)."""
-        self._activation = Activation(self._activation.dynamics, self.dt_s)
-        self.activation = 0.0
-        self.fitness = 1.0 - (1.0 - self.fitness) * math.exp(-duration_s / self.truth.recovery_time_s)
+        s, at, k = self._s, self._at, self._constants
+        start, length = int(self._k[k + ph.LINE_START]), int(self._k[k + ph.LINE_LENGTH])
+        s[start : start + length] = 0.0
+        s[at + ph.LINE_HEAD] = s[at + ph.ACTIVATION] = s[at + ph.RATE] = 0.0
+        s[at + ph.FITNESS] = 1.0 - (1.0 - self.fitness) * math.exp(-duration_s / self.truth.recovery_time_s)
         if self._variability is not None:
-            self.potentiation *= math.exp(-duration_s / self._variability.potentiation_decay_s)
+            s[at + ph.POTENTIATION] = self.potentiation * math.exp(
+                -duration_s / self._variability.potentiation_decay_s
+            )
 
 
 class Body:
@@ -182,19 +163,8 @@ class Body:
         self.dt_s = dt_s
         self.plant = subject.plant(stops)
         self.compliance = "compliance" in self.effects
-        self._passive = subject.passive if "passive_torque" in self.effects else None
-        self._transmission = subject.transmission if "transmission" in self.effects else None
         self._drive = subject.drive if "drive_estimates" in self.effects else None
         variability = subject.fes if "fes_variability" in self.effects else None
-        self._spread = variability.spread if variability is not None else None
-        # the two sides of a compliant coupling, each in the one plant expression of fesexo.dynamics
-        self._link = PlantParams(subject.exo.inertia_kgm2, 0.0, 0.0, subject.exo.friction_kinetic_nm,
-                                 subject.exo.friction_viscous_nms, stops)  # fmt: skip
-        self._arm = PlantParams(
-            subject.arm_inertia_kgm2, subject.gravity_gain_nm, subject.theta_rest_rad, 0.0, 0.0
-        )
-        self._k_nm_per_rad = subject.interface.stiffness_nm_per_rad
-        self._c_nms = subject.interface_damping_nms
         self.torque_limit_nm = torque_limit_nm
         self.noise = noise
         seq = (
@@ -203,54 +173,194 @@ class Body:
             else np.random.SeedSequence(seed)
         )
         noise_seq, self._drift_seq = seq.spawn(2)
-        self._rng = np.random.default_rng(noise_seq)
-        self._normals = _Normals(self._rng)
+        self._normals = _Normals(np.random.default_rng(noise_seq))
         self._trial_cv = subject.recruitment_drift if variability is None else variability.trial_cv
         noise_std = subject.torque_noise if variability is None else variability.pulse_cv
         noise_time_s = subject.torque_noise_time_s if variability is None else variability.pulse_noise_time_s
-        self.muscles = {
-            name: MuscleState(
-                truth, dt_s, self._normals, noise, noise_std, noise_time_s, fatigue, variability
-            )
-            for name, truth in subject.muscles.items()
-        }
-        self._biceps, self._triceps = self.muscles["biceps"], self.muscles["triceps"]
-        self.time_s = 0.0
-        self.theta_rad = subject.theta_rest_rad if theta0_rad is None else theta0_rad  # the forearm
-        self.theta_dot_rad_s = 0.0
-        self.link_theta_rad = self.theta_rad  # the exo's link
-        self.link_theta_dot_rad_s = 0.0
-        self.tau_exo_nm = 0.0  # the torque the drive reports (its current times the datasheet constant)
-        self.gap_rad = 0.0  # transmission: the rotor's position in the backlash, relative to the link
-        self._gap_rate_rad_s = 0.0
-        self.stuck = False  # transmission: the link is held by static friction this period
-        self._encoder_resolution_rad = subject.exo.encoder_resolution_rad
-        self._velocity_window: deque[float] = deque(
-            [self._encoder_reading_rad()] * ((self._drive.velocity_window_steps + 1) if self._drive else 1)
+        truths = (subject.muscles["biceps"], subject.muscles["triceps"])
+        lines = [max(1, round(m.delay_s / dt_s)) for m in truths]  # a response after the command
+        window = (self._drive.velocity_window_steps + 1) if self._drive is not None else 1
+        first_line = ph.MUSCLE_STATE + 2 * ph.MUSCLE_STATE_SIZE + window
+        self._s = np.zeros(first_line + sum(lines))
+        self._k = k = ph.plant_constants(self.plant)
+        k[ph.DT], k[ph.TORQUE_LIMIT], k[ph.FATIGUE] = dt_s, torque_limit_nm, float(fatigue)
+        k[ph.COMPLIANT] = float(self.compliance)
+        k[ph.LINK_INERTIA], k[ph.ARM_INERTIA] = subject.exo.inertia_kgm2, subject.arm_inertia_kgm2
+        k[ph.CUFF_STIFFNESS], k[ph.CUFF_DAMPING] = (
+            subject.interface.stiffness_nm_per_rad,
+            subject.interface_damping_nms,
         )
+        k[ph.ENCODER_RESOLUTION] = subject.exo.encoder_resolution_rad
+        if "passive_torque" in self.effects:
+            p = subject.passive
+            k[
+                [
+                    ph.HAS_PASSIVE,
+                    ph.PASSIVE_EXTENSION,
+                    ph.PASSIVE_FLEXION,
+                    ph.PASSIVE_DECAY,
+                    ph.PASSIVE_VISCOUS,
+                ]
+            ] = (1.0, p.extension_torque_nm, p.flexion_torque_nm, p.decay_rad, p.viscous_nms)
+        if "transmission" in self.effects:
+            t = subject.transmission
+            k[[ph.HAS_GEAR, ph.BREAKAWAY, ph.LOAD_FRICTION, ph.BACKLASH, ph.ROTOR_INERTIA]] = (
+                1.0,
+                t.breakaway_ratio,
+                t.load_friction_fraction,
+                t.backlash_rad,
+                t.rotor_inertia_kgm2,
+            )
+        if self._drive is not None:
+            d = self._drive
+            k[[ph.HAS_DRIVE, ph.TORQUE_RATIO, ph.RIPPLE_FRACTION, ph.COGGING, ph.RIPPLE_PHASE]] = (
+                1.0,
+                d.torque_ratio,
+                d.ripple_fraction,
+                d.cogging_nm,
+                d.ripple_phase_rad,
+            )
+        k[ph.WINDOW_LENGTH], k[ph.WINDOW_START] = window, ph.MUSCLE_STATE + 2 * ph.MUSCLE_STATE_SIZE
+        if variability is not None:
+            k[ph.HAS_SPREAD], k[ph.SPREAD_BI], k[ph.SPREAD_TRI] = (
+                1.0,
+                variability.spread["biceps"],
+                variability.spread["triceps"],
+            )
+        start = first_line
+        for i, (truth, line) in enumerate(zip(truths, lines, strict=True)):
+            m = ph.MUSCLE_CONSTANTS + i * ph.MUSCLE_CONSTANTS_SIZE
+            (a11, a12), (a21, a22) = (zoh := activation_zoh(truth.time_to_peak_s, dt_s))[0]
+            b1, b2 = zoh[1]
+            std = noise_std if noise else 0.0
+            decay = dt_s / noise_time_s  # Ornstein-Uhlenbeck step of the torque noise, and one draw's gain
+            k[m : m + ph.NOISE_GAIN + 1] = (
+                truth.sign,
+                truth.pw_threshold_s,
+                truth.pw_saturation_span_s,
+                truth.steepness_per_s,
+                truth.midpoint_s,
+                truth.nominal_current_a,
+                truth.peak_torque_nm,
+                truth.peak_angle_rad,
+                truth.width_rad,
+                truth.floor_fraction,
+                truth.fatigue_min,
+                truth.fatigue_time_s,
+                truth.recovery_time_s,
+                a11,
+                a12,
+                a21,
+                a22,
+                b1,
+                b2,
+                line,
+                start,
+                std,
+                decay,
+                std * math.sqrt(2.0 * decay),
+            )
+            if variability is not None:
+                k[m + ph.HAS_FORCE_VELOCITY] = 1.0
+                k[m + ph.MAX_SHORTENING], k[m + ph.HILL_CURVATURE] = (
+                    variability.max_shortening_rad_s,
+                    variability.hill_curvature,
+                )
+                if variability.potentiation_max > 0.0:
+                    k[
+                        [
+                            m + ph.HAS_POTENTIATION,
+                            m + ph.POTENTIATION_MAX,
+                            m + ph.POTENTIATION_RISE,
+                            m + ph.POTENTIATION_DECAY,
+                        ]
+                    ] = (
+                        1.0,
+                        variability.potentiation_max,
+                        variability.potentiation_rise_s,
+                        variability.potentiation_decay_s,
+                    )
+            start += line
+        s = self._s
+        for i in range(2):
+            s[ph.MUSCLE_STATE + i * ph.MUSCLE_STATE_SIZE + ph.FITNESS] = 1.0
+            s[ph.MUSCLE_STATE + i * ph.MUSCLE_STATE_SIZE + ph.GAIN] = 1.0
+        self.muscles = {
+            name: MuscleState(self, i, truth, variability)
+            for i, (name, truth) in enumerate(zip(("biceps", "triceps"), truths, strict=True))
+        }
+        theta = subject.theta_rest_rad if theta0_rad is None else theta0_rad  # the forearm
+        s[ph.THETA] = s[ph.LINK] = theta
+        self.time_s = 0.0
+        self._fill_window()
         self._recording: list[tuple[float, ...]] | None = None  # RECORDED rows
+
+    def _fill_window(self, reading_rad: float | None = None) -> None:
+        """The drive's velocity window holds only this encoder reading (the arm still; none: the
+        reading now)."""
+        self._observe()
+        k = self._k
+        start, length = int(k[ph.WINDOW_START]), int(k[ph.WINDOW_LENGTH])
+        self._s[start : start + length] = self._encoder_reading_rad() if reading_rad is None else reading_rad
+        self._s[ph.WINDOW_HEAD] = 0.0
+        self._observe()
+
+    def _observe(self) -> None:
+        """What the rest of the rig reads, after a change of the state made here (not a period)."""
+        self._seen = ph.observe(self._s, self._k, self._normals.left)
+
+    @property
+    def theta_rad(self) -> float:
+        """The forearm's true angle."""
+        return self._seen[1]
+
+    @theta_rad.setter
+    def theta_rad(self, value: float) -> None:
+        """Move the forearm alone (the link follows at the next period; tests' disturbances)."""
+        self._s[ph.THETA] = value
+        self._observe()
+
+    @property
+    def theta_dot_rad_s(self) -> float:
+        return self._seen[2]
+
+    @property
+    def link_theta_rad(self) -> float:
+        """The exo's link (the forearm itself without compliance)."""
+        return self._seen[3]
+
+    @property
+    def link_theta_dot_rad_s(self) -> float:
+        return self._seen[4]
+
+    @property
+    def tau_exo_nm(self) -> float:
+        """The torque the drive reports (its current times the datasheet constant)."""
+        return self._seen[5]
 
     @property
     def encoder_theta_rad(self) -> float:
         """Where the drive's encoder is: the rotor side, the link plus the backlash gap."""
-        return self.link_theta_rad + self.gap_rad
+        return self._seen[6]
 
     def _encoder_reading_rad(self) -> float:
         """The encoder's angle as it reads it: quantized to its resolution."""
-        q = self._encoder_resolution_rad
-        return round((self.link_theta_rad + self.gap_rad) / q) * q
-
-    @property
-    def encoder_theta_dot_rad_s(self) -> float:
-        return self.link_theta_dot_rad_s + self._gap_rate_rad_s
+        return self._seen[7]
 
     def drive_velocity_rad_s(self) -> float:
         """The velocity the drive knows: with drive_estimates its encoder's differences averaged over
         its window (quantized, delayed by half the window), else the rotor's true velocity."""
-        if self._drive is None:
-            return self.encoder_theta_dot_rad_s
-        window = self._velocity_window
-        return (window[-1] - window[0]) / ((len(window) - 1) * self.dt_s)
+        return self._seen[8]
+
+    @property
+    def gap_rad(self) -> float:
+        """Transmission: the rotor's position in the backlash, relative to the link."""
+        return float(self._s[ph.GAP])
+
+    @property
+    def stuck(self) -> bool:
+        """Transmission: the link is held by static friction this period."""
+        return bool(self._s[ph.STUCK])
 
     def fes_torque_nm(self) -> float:
         """Sum of the muscles' torques now (true, not measured)."""
@@ -266,84 +376,42 @@ class Body:
         current_triceps_a: float = 0.0,
     ) -> tuple[float, float]:
         """Advance one period with these device outputs held; returns the true (θ, θ̇) of the forearm."""
-        limit = self.torque_limit_nm
-        tau = min(max(tau_exo_nm, -limit), limit)
-        self.tau_exo_nm = tau
-        if self._drive is not None:
-            tau = self._drive.delivered_nm(tau, self.encoder_theta_rad)
-        bi, tri = self._biceps, self._triceps
-        if self._spread is None:
-            bi.step(pw_biceps_s, current_biceps_a)
-            tri.step(pw_triceps_s, current_triceps_a)
-        else:  # current spread: each channel also recruits a share of its antagonist
-            from_bi = self._spread["biceps"] * bi.recruitment(pw_biceps_s, current_biceps_a)
-            from_tri = self._spread["triceps"] * tri.recruitment(pw_triceps_s, current_triceps_a)
-            bi.step(pw_biceps_s, current_biceps_a, from_tri)
-            tri.step(pw_triceps_s, current_triceps_a, from_bi)
-        theta, theta_dot = self.theta_rad, self.theta_dot_rad_s
-        tau_bi, tau_tri = bi.torque_nm(theta, theta_dot), tri.torque_nm(theta, theta_dot)
-        tau_arm = tau_bi + tau_tri
-        if self._passive is not None:
-            tau_arm += self._passive.torque_nm(theta, theta_dot)
-        if self._transmission is not None:
-            tau = self._through_gear(tau)
-        if self.compliance:
-            self._coupled_step(tau, tau_arm)
-        else:
-            self._rigid_step(tau, tau_arm)
+        normals = self._normals
+        if normals.left < ph.NORMALS_PER_PERIOD:
+            normals.ensure(ph.NORMALS_PER_PERIOD)
+        seen = self._seen = ph.period(
+            self._s,
+            self._k,
+            tau_exo_nm,
+            pw_biceps_s,
+            pw_triceps_s,
+            current_biceps_a,
+            current_triceps_a,
+            normals.block,
+            normals.left,
+        )
+        normals.left = seen[0]
         self.time_s += self.dt_s
-        if self._drive is not None:
-            self._velocity_window.append(self._encoder_reading_rad())
-            self._velocity_window.popleft()
         if self._recording is not None:
+            bi, tri, s = self.muscles["biceps"], self.muscles["triceps"], self._s
             self._recording.append(
-                (self.time_s, self.theta_rad, tau_bi, tau_tri, bi.torque_scale, tri.torque_scale)
+                (
+                    self.time_s,
+                    seen[1],
+                    float(s[ph.TAU_BI]),
+                    float(s[ph.TAU_TRI]),
+                    bi.torque_scale,
+                    tri.torque_scale,
+                )
             )
-        return self.theta_rad, self.theta_dot_rad_s
+        return seen[1], seen[2]
 
     def _through_gear(self, tau_motor_nm: float) -> float:
-        """Transmission: the torque that reaches the link through the backlash and the load-dependent
-        friction. In contact on the side the motor pushes toward, all of it; inside the gap none,
-        while the rotor crosses it on its own inertia."""
-        t = self._transmission
-        assert t is not None
-        half = 0.5 * t.backlash_rad
-        g = self.gap_rad
-        side = 1.0 if g >= half else -1.0 if g <= -half else 0.0
-        if side != 0.0 and tau_motor_nm * side >= 0.0:
-            self._gap_rate_rad_s = 0.0
-        else:  # free in the gap
-            rate = self._gap_rate_rad_s + tau_motor_nm / t.rotor_inertia_kgm2 * self.dt_s
-            g += rate * self.dt_s
-            if abs(g) >= half:  # it closes within this period: contact from here on
-                g, rate = math.copysign(half, g), 0.0
-            self.gap_rad, self._gap_rate_rad_s = g, rate
-            if abs(g) < half:
-                return 0.0
-        w = self.link_theta_dot_rad_s
-        return tau_motor_nm - t.load_friction_fraction * abs(tau_motor_nm) * math.tanh(FRICTION_TANH_GAIN * w)
-
-    def _sticks(self, theta_dot_before: float, theta_dot_after: float, net_torque_nm: float) -> bool:
-        """Transmission: the link's velocity reached or crossed zero this period and the torque on it
-        (friction aside) is below the static friction: it sticks (Karnopp's model)."""
-        t = self._transmission
-        if t is None:
-            return False
-        stopping = theta_dot_before == 0.0 or theta_dot_before * theta_dot_after <= 0.0
-        return stopping and abs(net_torque_nm) <= t.breakaway_ratio * self.subject.exo.friction_kinetic_nm
-
-    def _rigid_step(self, tau_motor_nm: float, tau_arm_nm: float) -> None:
-        theta, theta_dot = self.theta_rad, self.theta_dot_rad_s
-        new_theta, new_theta_dot = rk4_step(theta, theta_dot, tau_motor_nm, tau_arm_nm, self.plant, self.dt_s)
-        if self._transmission is not None:
-            net = tau_motor_nm + tau_arm_nm + gravity_torque(theta, self.plant)
-            if self.plant.stops is not None:
-                net += stop_torque(theta, 0.0, self.plant.stops)
-            self.stuck = self._sticks(theta_dot, new_theta_dot, net)
-            if self.stuck:
-                new_theta, new_theta_dot = theta, 0.0
-        self.theta_rad, self.theta_dot_rad_s = new_theta, new_theta_dot
-        self.link_theta_rad, self.link_theta_dot_rad_s = new_theta, new_theta_dot
+        """Transmission: the torque that reaches the link now for this motor torque (see
+        fesexo.hardware.sim.physics.through_gear), the rotor's travel in the backlash taken."""
+        tau = float(ph.through_gear(tau_motor_nm, self._s, self._k))
+        self._observe()
+        return tau
 
     def start_recording(self) -> float:
         """Keep the simulator's truth after every step from now on (RECORDED); the time it starts."""
@@ -355,52 +423,6 @@ class Body:
         rows = np.array(self._recording or [], dtype=float).reshape(-1, len(RECORDED))
         self._recording = None
         return {name: rows[:, i] for i, name in enumerate(RECORDED)}
-
-    def _coupled_step(self, tau_motor_nm: float, tau_arm_nm: float) -> None:
-        """One classical Runge-Kutta step of link and forearm joined by the cuff (torques held); a link
-        held by static friction stays put while the forearm moves on the cuff."""
-        k, c, link, dt = self._k_nm_per_rad, self._c_nms, self._link, self.dt_s
-        lo, hi, free, stopped = link.stages
-        arm_acc = self._arm.accelerate
-        q, w, a, v = self.link_theta_rad, self.link_theta_dot_rad_s, self.theta_rad, self.theta_dot_rad_s
-        held = self.stuck and self._transmission is not None
-        # the four stages' rates; the cuff passes k (q − a) + c (w − v) from the link to the forearm
-        h = 0.5 * dt
-        cuff = k * (q - a) + c * (w - v)
-        dw1, dv1 = (
-            0.0 if held else (free if lo <= q <= hi else stopped)(q, w, tau_motor_nm, -cuff),
-            arm_acc(a, v, cuff, tau_arm_nm),
-        )
-        q2, w2, a2, v2 = q + h * w, w + h * dw1, a + h * v, v + h * dv1
-        cuff = k * (q2 - a2) + c * (w2 - v2)
-        dw2, dv2 = (
-            0.0 if held else (free if lo <= q2 <= hi else stopped)(q2, w2, tau_motor_nm, -cuff),
-            arm_acc(a2, v2, cuff, tau_arm_nm),
-        )
-        q3, w3, a3, v3 = q + h * w2, w + h * dw2, a + h * v2, v + h * dv2
-        cuff = k * (q3 - a3) + c * (w3 - v3)
-        dw3, dv3 = (
-            0.0 if held else (free if lo <= q3 <= hi else stopped)(q3, w3, tau_motor_nm, -cuff),
-            arm_acc(a3, v3, cuff, tau_arm_nm),
-        )
-        q4, w4, a4, v4 = q + dt * w3, w + dt * dw3, a + dt * v3, v + dt * dv3
-        cuff = k * (q4 - a4) + c * (w4 - v4)
-        dw4, dv4 = (
-            0.0 if held else (free if lo <= q4 <= hi else stopped)(q4, w4, tau_motor_nm, -cuff),
-            arm_acc(a4, v4, cuff, tau_arm_nm),
-        )
-        new_q = q + dt / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)
-        new_w = w + dt / 6.0 * (dw1 + 2.0 * dw2 + 2.0 * dw3 + dw4)
-        self.theta_rad = a + dt / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
-        self.theta_dot_rad_s = v + dt / 6.0 * (dv1 + 2.0 * dv2 + 2.0 * dv3 + dv4)
-        if self._transmission is not None:
-            net = tau_motor_nm - (k * (q - a) + c * (w - v))
-            if link.stops is not None and not lo <= q <= hi:  # inside the stops their torque is exactly 0
-                net += stop_torque(q, 0.0, link.stops)
-            self.stuck = self._sticks(w, new_w, net)
-            if self.stuck:
-                new_q, new_w = q, 0.0
-        self.link_theta_rad, self.link_theta_dot_rad_s = new_q, new_w
 
     def sense(self) -> SensorReading:
         """The drive's readings now: its encoder's quantized angle (rotor side), its velocity (the true
@@ -434,16 +456,21 @@ class Body:
 
     def place(self, theta_rad: float) -> None:
         """The operator holds the arm still at this angle (forearm, link and rotor together)."""
-        self.theta_rad = self.link_theta_rad = theta_rad
-        self.theta_dot_rad_s = self.link_theta_dot_rad_s = self._gap_rate_rad_s = self.gap_rad = 0.0
-        self._velocity_window = deque([self._encoder_reading_rad()] * len(self._velocity_window))
+        s = self._s
+        s[ph.THETA] = s[ph.LINK] = theta_rad
+        s[ph.THETA_DOT] = s[ph.LINK_DOT] = s[ph.GAP_RATE] = s[ph.GAP] = 0.0
+        self._fill_window()
 
     def rest(self, duration_s: float, advance_time: bool = True) -> None:
         """The subject rests without stimulation (the exo holds the arm still)."""
         for m in self.muscles.values():
             m.rest(duration_s)
-        self.theta_dot_rad_s = self.link_theta_dot_rad_s = self._gap_rate_rad_s = 0.0
+        s = self._s
+        s[ph.THETA_DOT] = s[ph.LINK_DOT] = s[ph.GAP_RATE] = 0.0
         if self._drive is not None:  # at rest the drive's estimate settles to zero
-            self._velocity_window = deque([self._velocity_window[-1]] * len(self._velocity_window))
+            k = self._k
+            newest = (int(s[ph.WINDOW_HEAD]) - 1) % int(k[ph.WINDOW_LENGTH])
+            self._fill_window(float(s[int(k[ph.WINDOW_START]) + newest]))
+        self._observe()
         if advance_time:
             self.time_s += duration_s

@@ -17,13 +17,10 @@ import numpy as np
 from scipy.optimize import brentq
 
 from fesexo.dynamics import PlantParams, arm_inertia_kgm2, force_velocity
+from fesexo.hardware.sim import physics
 
 MUSCLE_SIGN = {"biceps": 1.0, "triceps": -1.0}  # biceps flexes (+), triceps extends (−)
 GRAVITY_MPS2 = 9.81
-# the elbow's anatomical ends in fesexo's angle (0 at a right angle, flexion +): full extension is an
-# elbow angle of 0°, full flexion about 145°
-FULL_EXTENSION_RAD = math.radians(-90.0)
-FULL_FLEXION_RAD = math.radians(55.0)
 
 
 @dataclass(frozen=True)
@@ -52,23 +49,27 @@ class MuscleTruth:
     fatigue_time_s: float
     recovery_time_s: float
 
-    def _sigmoid(self, x_s: float) -> float:
-        b, c = self.steepness_per_s, self.midpoint_s
-        return 1.0 / (1.0 + math.exp(-b * (x_s - c))) - 1.0 / (1.0 + math.exp(b * c))
-
     def recruitment(self, pw_s: float, current_a: float | None = None) -> float:
         """Fraction of the muscle recruited by one pulse of width pw_s (1 at threshold + span)."""
         current = self.nominal_current_a if current_a is None else current_a
-        x = pw_s * (current / self.nominal_current_a) - self.pw_threshold_s
-        if x <= 0.0 or current <= 0.0:
-            return 0.0
-        return self._sigmoid(x) / self._sigmoid(self.pw_saturation_span_s)
+        return float(
+            physics.recruitment(
+                pw_s,
+                current,
+                self.pw_threshold_s,
+                self.pw_saturation_span_s,
+                self.steepness_per_s,
+                self.midpoint_s,
+                self.nominal_current_a,
+            )
+        )
 
     def max_torque_nm(self, theta_rad: float) -> float:
         """Fresh muscle's torque magnitude at full recruitment at this elbow angle (> 0)."""
-        z = (theta_rad - self.peak_angle_rad) / self.width_rad
-        return self.peak_torque_nm * (
-            self.floor_fraction + (1.0 - self.floor_fraction) * math.exp(-0.5 * z * z)
+        return float(
+            physics.max_torque(
+                theta_rad, self.peak_torque_nm, self.peak_angle_rad, self.width_rad, self.floor_fraction
+            )
         )
 
     def comfort_pw_at(self, current_a: float) -> float:
@@ -127,11 +128,15 @@ class PassiveJointTruth:
 
     def torque_nm(self, theta_rad: float, theta_dot_rad_s: float) -> float:
         """Signed passive torque at this angle and velocity (flexion +)."""
-        d = self.decay_rad
-        return (
-            self.extension_torque_nm * math.exp(-(theta_rad - FULL_EXTENSION_RAD) / d)
-            - self.flexion_torque_nm * math.exp(-(FULL_FLEXION_RAD - theta_rad) / d)
-            - self.viscous_nms * theta_dot_rad_s
+        return float(
+            physics.passive(
+                theta_rad,
+                theta_dot_rad_s,
+                self.extension_torque_nm,
+                self.flexion_torque_nm,
+                self.decay_rad,
+                self.viscous_nms,
+            )
         )
 
 
@@ -170,14 +175,18 @@ class DriveTruth:
     ripple_phase_rad: float
     velocity_window_steps: int  # control periods the velocity estimate averages over
 
-    RIPPLE_PERIODS_PER_TURN = 126  # AK80-6: 21 pole pairs behind a 6:1 gear
-
     def delivered_nm(self, commanded_nm: float, rotor_theta_rad: float) -> float:
         """Torque the motor delivers for a commanded (reported) torque at this rotor angle."""
-        ripple = (self.ripple_fraction * abs(commanded_nm) + self.cogging_nm) * math.sin(
-            self.RIPPLE_PERIODS_PER_TURN * rotor_theta_rad + self.ripple_phase_rad
+        return float(
+            physics.delivered(
+                commanded_nm,
+                rotor_theta_rad,
+                self.torque_ratio,
+                self.ripple_fraction,
+                self.cogging_nm,
+                self.ripple_phase_rad,
+            )
         )
-        return self.torque_ratio * commanded_nm + ripple
 
 
 @dataclass(frozen=True)
