@@ -372,6 +372,23 @@ def _sticks(theta_dot_before: float, theta_dot_after: float, net_torque_nm: floa
 
 
 @jit
+def _held_or_moved(
+    position: float,
+    velocity: float,
+    new_position: float,
+    new_velocity: float,
+    net_torque_nm: float,
+    s: np.ndarray,
+    k: np.ndarray,
+) -> tuple[float, float]:
+    """Transmission: the link's state after the period, kept where it was if static friction holds
+    it (its STUCK flag set for the next period)."""
+    stuck = _sticks(velocity, new_velocity, net_torque_nm, k)
+    s[STUCK] = 1.0 if stuck else 0.0
+    return (position, 0.0) if stuck else (new_position, new_velocity)
+
+
+@jit
 def _stops_torque(theta: float, k: np.ndarray) -> float:
     """fesexo.dynamics.stop_torque at rest (θ̇ = 0): the end stops' spring, zero inside them."""
     over = max(theta - k[STOP_HI], 0.0)
@@ -389,10 +406,7 @@ def _rigid_step(tau_motor_nm: float, tau_arm_nm: float, s: np.ndarray, k: np.nda
         net = tau_motor_nm + tau_arm_nm + -k[GRAVITY] * math.sin(theta - k[THETA_REST])
         if math.isfinite(k[STOP_LO]):
             net += _stops_torque(theta, k)
-        stuck = _sticks(theta_dot, new_theta_dot, net, k)
-        s[STUCK] = 1.0 if stuck else 0.0
-        if stuck:
-            new_theta, new_theta_dot = theta, 0.0
+        new_theta, new_theta_dot = _held_or_moved(theta, theta_dot, new_theta, new_theta_dot, net, s, k)
     s[THETA], s[THETA_DOT] = new_theta, new_theta_dot
     s[LINK], s[LINK_DOT] = new_theta, new_theta_dot
 
@@ -462,10 +476,7 @@ def _coupled_step(tau_motor_nm: float, tau_arm_nm: float, s: np.ndarray, k: np.n
         net = tau_motor_nm - (kc * (q - a) + c * (w - v))
         if not k[STOP_LO] <= q <= k[STOP_HI]:  # inside the stops their torque is exactly 0
             net += _stops_torque(q, k)
-        stuck = _sticks(w, new_w, net, k)
-        s[STUCK] = 1.0 if stuck else 0.0
-        if stuck:
-            new_q, new_w = q, 0.0
+        new_q, new_w = _held_or_moved(q, w, new_q, new_w, net, s, k)
     s[LINK], s[LINK_DOT] = new_q, new_w
 
 
