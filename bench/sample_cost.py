@@ -4,8 +4,9 @@ Issue #19 asks for pd ≥ 25× real time, mpc-fes ≥ 12× and a virtual calibra
 through the drivers a real rig uses. This bench splits each sample's wall time, in the same runs users
 make, into:
 
-- the simulated rig: the drive's frame handling (its command decode, the body's step, its sensors and
-  reply) and the stimulator's input it serves at each frame;
+- the simulated rig: the drive's frame handling (in lockstep a set-point is one compiled call, its
+  decode, the body's period, its sensors and reply; the rest is its Python around it and the wire)
+  and the stimulator's input it serves at each frame;
 - the controller: the torque law, the pulse-width law and the work after the command (the MPC's
   solves in lockstep);
 - the rest of the host: the loop, the supervisor, the drivers, the codecs, python-can.
@@ -35,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.before_after import CALIBRATED, CALIBRATION_TARGET_S
 from bench.before_after import TARGETS as TRIAL_TARGETS
 from bench.common import run_one_trial, save, table
+from fesexo.hardware.sim import drive_frame
 from fesexo.hardware.sim.body import Body
 from fesexo.hardware.sim.motor_node import SimulatedMotorNode
 from fesexo.hardware.sim.stimulator import SerialDevice
@@ -52,7 +54,8 @@ class Split:
     samples: int = 0
     loop_s: float = 0.0  # inside the control loop
     rig_s: float = 0.0  # of which in the simulated rig
-    body_s: float = 0.0  # of which (in the rig) the body's step
+    body_s: float = 0.0  # of which (in the rig) the body's step, outside the compiled frame
+    frame_s: float = 0.0  # of which (in the rig) the compiled set-point frame (the body's period inside)
     stimulator_s: float = 0.0  # of which (in the rig) the stimulator's input served at each frame
     controller_s: float = 0.0  # of which in the controller's laws
 
@@ -63,8 +66,9 @@ class Split:
             "sample_us": self.loop_s / n * 1e6,
             "rig_us": self.rig_s / n * 1e6,
             "body_us": self.body_s / n * 1e6,
+            "frame_us": self.frame_s / n * 1e6,
             "stimulator_us": self.stimulator_s / n * 1e6,
-            "drive_us": (self.rig_s - self.body_s - self.stimulator_s) / n * 1e6,
+            "drive_us": (self.rig_s - self.body_s - self.frame_s - self.stimulator_s) / n * 1e6,
             "controller_us": self.controller_s / n * 1e6,
             "host_us": host / n * 1e6,
         }
@@ -86,7 +90,7 @@ def timing(split: Split) -> Iterator[None]:
     """Time the simulated rig's parts and the loop's laws of every rig built inside."""
     run = ControlLoop._run
     parts = [(SimulatedMotorNode, "_on_frame", "rig_s"), (Body, "step", "body_s"),
-             (SerialDevice, "serve_step", "stimulator_s")]  # fmt: skip
+             (drive_frame, "set_point", "frame_s"), (SerialDevice, "serve_step", "stimulator_s")]  # fmt: skip
     originals = [getattr(cls, name) for cls, name, _ in parts]
 
     def timed_run(
@@ -162,9 +166,10 @@ def main() -> dict[str, object]:
     rows = [
         ("µs a sample", "sample_us"),
         ("  simulated rig", "rig_us"),
-        ("    its body's step", "body_us"),
+        ("    its compiled set-point frame (the body inside)", "frame_us"),
+        ("    its body's step, outside that frame", "body_us"),
         ("    its stimulator's input", "stimulator_us"),
-        ("    its drive (decode, sensors, reply, wire)", "drive_us"),
+        ("    the rest of its drive (Python, the wire)", "drive_us"),
         ("  controller", "controller_us"),
         ("  rest of the host", "host_us"),
     ]

@@ -71,26 +71,53 @@ def model(name: str) -> MotorModel:
         raise ProtocolError(f"unknown motor model {name!r}; known: {', '.join(MOTOR_MODELS)}") from None
 
 
+def encode_field(x: float, lo: float, hi: float, top: int) -> int:
+    """x in [lo, hi] onto an unsigned code in [0, top] (clamped, truncating toward the lower code)."""
+    if x != x:  # NaN never reaches the wire
+        raise ProtocolError("cannot encode NaN")
+    x = lo if x < lo else hi if x > hi else x
+    # the tiny offset keeps decode -> encode exact despite floating-point rounding
+    code = int((x - lo) * top / (hi - lo) + 1e-6)
+    return code if code < top else top
+
+
+def decode_field(code: int, lo: float, hi: float, top: int) -> float:
+    return code * (hi - lo) / top + lo
+
+
+def command_codes(data: bytes | bytearray) -> tuple[int, int, int, int, int]:
+    """The five codes (p, v, K_p, K_d, τ) packed in a command frame's 8 bytes."""
+    return (
+        (data[0] << 8) | data[1],
+        (data[2] << 4) | (data[3] >> 4),
+        ((data[3] & 0xF) << 8) | data[4],
+        (data[5] << 4) | (data[6] >> 4),
+        ((data[6] & 0xF) << 8) | data[7],
+    )
+
+
+def reply_bytes(
+    motor_id: int, p: int, v: int, t: int, temperature_c: int, fault: int
+) -> tuple[int, int, int, int, int, int, int, int]:
+    """A reply frame's 8 bytes from its codes (the temperature clamped to a byte)."""
+    temperature = min(max(int(temperature_c), 0), 0xFF)
+    return (motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF, temperature, fault)
+
+
 class _Field:
     """One linearly mapped field of a frame: x in [lo, hi] onto an unsigned code of ``bits`` bits
     (clamped, truncating toward the lower code), and back."""
 
-    __slots__ = ("hi", "lo", "span", "top")
+    __slots__ = ("hi", "lo", "top")
 
     def __init__(self, lo: float, hi: float, bits: int) -> None:
-        self.lo, self.hi, self.span, self.top = lo, hi, hi - lo, (1 << bits) - 1
+        self.lo, self.hi, self.top = lo, hi, (1 << bits) - 1
 
     def encode(self, x: float) -> int:
-        if x != x:  # NaN never reaches the wire
-            raise ProtocolError("cannot encode NaN")
-        lo, hi = self.lo, self.hi
-        x = lo if x < lo else hi if x > hi else x
-        # the tiny offset keeps decode -> encode exact despite floating-point rounding
-        code = int((x - lo) * self.top / self.span + 1e-6)
-        return code if code < self.top else self.top
+        return encode_field(x, self.lo, self.hi, self.top)
 
     def decode(self, code: int) -> float:
-        return code * self.span / self.top + self.lo
+        return decode_field(code, self.lo, self.hi, self.top)
 
 
 _SPECIAL_FRAMES = {special.value: special for special in Special}
@@ -141,12 +168,13 @@ class MitCodec:
         special = _SPECIAL_FRAMES.get(raw)
         if special is not None:
             return special
+        p, v, kp, kd, t = command_codes(raw)
         return MotorCommand(
-            self.position.decode((raw[0] << 8) | raw[1]),
-            self.velocity.decode((raw[2] << 4) | (raw[3] >> 4)),
-            self.kp.decode(((raw[3] & 0xF) << 8) | raw[4]),
-            self.kd.decode((raw[5] << 4) | (raw[6] >> 4)),
-            self.torque.decode(((raw[6] & 0xF) << 8) | raw[7]),
+            self.position.decode(p),
+            self.velocity.decode(v),
+            self.kp.decode(kp),
+            self.kd.decode(kd),
+            self.torque.decode(t),
         )
 
     def encode_reply(self, reply: MotorReply) -> bytes:
@@ -156,11 +184,7 @@ class MitCodec:
         p = self.position.encode(reply.position_rad)
         v = self.velocity.encode(reply.velocity_rad_s)
         t = self.torque.encode(reply.torque_nm)
-        temperature = min(max(int(reply.temperature_c), 0), 0xFF)
-        return bytes((
-            reply.motor_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF,
-            temperature, int(reply.fault),
-        ))  # fmt: skip
+        return bytes(reply_bytes(reply.motor_id, p, v, t, reply.temperature_c, int(reply.fault)))
 
     def decode_reply(self, data: bytes) -> MotorReply:
         """A drive's reply; 6 bytes at least (temperature and error byte optional)."""

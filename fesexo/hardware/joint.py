@@ -18,6 +18,26 @@ from typing import Any
 from fesexo.protocol import ExoRig
 
 
+def drive_rad_of(
+    joint_rad: float, ratio: float, direction: float, reference_rad: float, drive_rad_at_reference: float
+) -> float:
+    """The drive's position at this joint angle (JointZero.drive_rad, on plain numbers: the simulated
+    drive's compiled frame computes it too)."""
+    return drive_rad_at_reference + direction * ratio * (joint_rad - reference_rad)
+
+
+def drive_velocity_of(joint_rad_s: float, ratio: float, direction: float) -> float:
+    return direction * ratio * joint_rad_s
+
+
+def joint_torque_of(drive_torque_nm: float, ratio: float, direction: float) -> float:
+    return direction * ratio * drive_torque_nm
+
+
+def drive_torque_of(joint_torque_nm: float, ratio: float, direction: float) -> float:
+    return direction * joint_torque_nm / ratio
+
+
 @dataclass(frozen=True)
 class JointZero:
     """The drive-to-joint mapping of one power-up of the drive (SI units)."""
@@ -38,21 +58,25 @@ class JointZero:
         )
 
     def drive_rad(self, joint_rad: float) -> float:
-        return self.drive_rad_at_reference + self.direction * self.transmission_ratio * (
-            joint_rad - self.reference_rad
+        return drive_rad_of(
+            joint_rad,
+            self.transmission_ratio,
+            self.direction,
+            self.reference_rad,
+            self.drive_rad_at_reference,
         )
 
     def joint_velocity_rad_s(self, drive_rad_s: float) -> float:
         return self.direction * drive_rad_s / self.transmission_ratio
 
     def drive_velocity_rad_s(self, joint_rad_s: float) -> float:
-        return self.direction * self.transmission_ratio * joint_rad_s
+        return drive_velocity_of(joint_rad_s, self.transmission_ratio, self.direction)
 
     def joint_torque_nm(self, drive_torque_nm: float) -> float:
-        return self.direction * self.transmission_ratio * drive_torque_nm
+        return joint_torque_of(drive_torque_nm, self.transmission_ratio, self.direction)
 
     def drive_torque_nm(self, joint_torque_nm: float) -> float:
-        return self.direction * joint_torque_nm / self.transmission_ratio
+        return drive_torque_of(joint_torque_nm, self.transmission_ratio, self.direction)
 
     def matches(self, exo: ExoRig) -> bool:
         """Whether the zero was taken with this protocol's transmission and reference posture."""

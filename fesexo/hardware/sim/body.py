@@ -191,6 +191,11 @@ class Body:
             subject.interface_damping_nms,
         )
         k[ph.ENCODER_RESOLUTION] = subject.exo.encoder_resolution_rad
+        k[ph.NOISY], k[ph.VELOCITY_NOISE], k[ph.TORQUE_NOISE] = (
+            float(noise),
+            subject.exo.velocity_noise_rad_s,
+            subject.exo.torque_noise_nm,
+        )
         if "passive_torque" in self.effects:
             p = subject.passive
             k[
@@ -376,21 +381,25 @@ class Body:
         current_triceps_a: float = 0.0,
     ) -> tuple[float, float]:
         """Advance one period with these device outputs held; returns the true (θ, θ̇) of the forearm."""
-        normals = self._normals
-        if normals.left < ph.NORMALS_PER_PERIOD:
-            normals.ensure(ph.NORMALS_PER_PERIOD)
-        seen = self._seen = ph.period(
-            self._s,
-            self._k,
-            tau_exo_nm,
-            pw_biceps_s,
-            pw_triceps_s,
-            current_biceps_a,
-            current_triceps_a,
-            normals.block,
-            normals.left,
+        s, k, block, left = self.period_inputs(ph.NORMALS_PER_PERIOD)
+        seen = ph.period(
+            s, k, tau_exo_nm, pw_biceps_s, pw_triceps_s, current_biceps_a, current_triceps_a, block, left
         )
-        normals.left = seen[0]
+        self.period_done(seen, seen[0])
+        return seen[1], seen[2]
+
+    def period_inputs(self, draws: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """For a compiled caller running ``physics.period`` itself (the simulated drive's frame): the
+        state, the constants, the normal draws and how many are left (at least ``draws``)."""
+        normals = self._normals
+        if normals.left < draws:
+            normals.ensure(draws)
+        return self._s, self._k, normals.block, normals.left
+
+    def period_done(self, seen: ph.Observed, draws_left: int) -> None:
+        """A period has run (``seen``: what physics.period returned; the normal draws left now)."""
+        self._seen = seen
+        self._normals.left = draws_left
         self.time_s += self.dt_s
         if self._recording is not None:
             bi, tri, s = self.muscles["biceps"], self.muscles["triceps"], self._s
@@ -404,7 +413,6 @@ class Body:
                     tri.torque_scale,
                 )
             )
-        return seen[1], seen[2]
 
     def _through_gear(self, tau_motor_nm: float) -> float:
         """Transmission: the torque that reaches the link now for this motor torque (see
@@ -425,19 +433,13 @@ class Body:
         return {name: rows[:, i] for i, name in enumerate(RECORDED)}
 
     def sense(self) -> SensorReading:
-        """The drive's readings now: its encoder's quantized angle (rotor side), its velocity (the true
-        one plus noise, or with drive_estimates its own estimate) and its torque (the current it drove
-        times the datasheet constant, plus noise)."""
-        exo = self.subject.exo
-        theta = self._encoder_reading_rad()
-        velocity = self.drive_velocity_rad_s()
-        if not self.noise:
-            return SensorReading(theta, velocity, self.tau_exo_nm)
-        return SensorReading(
-            theta,
-            velocity + (0.0 if self._drive is not None else exo.velocity_noise_rad_s * self._normals()),
-            self.tau_exo_nm + exo.torque_noise_nm * self._normals(),
-        )
+        """The drive's readings now (fesexo.hardware.sim.physics.sense)."""
+        normals = self._normals
+        if normals.left < ph.NORMALS_PER_READING:
+            normals.ensure(ph.NORMALS_PER_READING)
+        left, theta, velocity, tau = ph.sense(self._s, self._k, normals.block, normals.left)
+        normals.left = left
+        return SensorReading(theta, velocity, tau)
 
     def start_trial(self, repetition: int) -> None:
         """A new trial, its condition's `repetition`-th (from 0): each muscle's recruitment gain drifts

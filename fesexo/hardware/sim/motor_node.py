@@ -25,11 +25,13 @@ from fesexo.errors import ProtocolError
 from fesexo.hardware import cubemars
 from fesexo.hardware.cubemars import MotorCommand, MotorFault, MotorReply, Special
 from fesexo.hardware.joint import JointZero
+from fesexo.hardware.sim import drive_frame
 from fesexo.hardware.sim.body import Body, SensorReading
 from fesexo.hardware.sim.stimulator import StimulationOutputs
 from fesexo.hardware.sim.wire import SimulatedCanBus, data_frame
 
 HOST_ID = 0
+TEMPERATURE_C = 30  # the simulated drive's reported temperature
 MAX_CATCH_UP_STEPS = 200  # a host stalled longer than this many periods: the gap is skipped, not replayed
 
 
@@ -93,11 +95,15 @@ class SimulatedMotorNode:
         self.faults = MotorFaults()
         self.serve_stimulator: Callable[[], None] | None = None  # served at each frame (see the rig)
         self.enabled = False
+        self._set_point: MotorCommand | drive_frame.SetPoint = MotorCommand()  # see setpoint
+        # the compiled answer to a set-point in lockstep (drive_frame), and what it needs
+        self._ranges, self._tops = drive_frame.codec_constants(self.codec)
+        self._reply_data = bytearray(8)
+        self._compiled = self.lockstep and 0 <= motor_id <= 0xFF
         self.zero_offset_rad = 0.0
-        self.setpoint = MotorCommand()
         self.last_command_s = 0.0
         self.frames_rejected = 0
-        self._frozen: SensorReading | None = None
+        self._frozen: tuple[float, float, float] | None = None  # the last reading sent
         self.held_at_rad: float | None = None  # while released, the operator holds the arm here
         self._notifier: can.Notifier | None = None
         self.reply_budget_s = reply_budget_s if bus is not None else None
@@ -107,6 +113,26 @@ class SimulatedMotorNode:
         else:
             self._bus = bus
             self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
+
+    @property
+    def setpoint(self) -> MotorCommand:
+        """The set-point the drive acts on now."""
+        sp = self._set_point
+        return sp if isinstance(sp, MotorCommand) else MotorCommand(*sp)
+
+    @setpoint.setter
+    def setpoint(self, value: MotorCommand) -> None:
+        self._set_point = value
+
+    @property
+    def zero_offset_rad(self) -> float:
+        """The drive's own origin: its encoder's position where its last Set Zero was taken."""
+        return self._zero_offset_rad
+
+    @zero_offset_rad.setter
+    def zero_offset_rad(self, value: float) -> None:
+        self._zero_offset_rad = value
+        self._drive_constants = drive_frame.drive_constants(self.mount, value, self.model.torque_limit_nm)
 
     def stop(self) -> None:
         if self._notifier is not None:
@@ -150,6 +176,60 @@ class SimulatedMotorNode:
         bi, tri = self.outputs.muscle_outputs(self.body.time_s)
         self.body.step(self.mount.joint_torque_nm(self.motor_torque_nm()), bi[0], tri[0], bi[1], tri[1])
 
+    def _answered(self, data: bytearray) -> bool:
+        """A set-point in lockstep, the drive enabled and no fault injected: answered by the compiled
+        frame (drive_frame), byte for byte as ``_answer`` would; False, untouched, for anything else."""
+        faults = self.faults
+        if (
+            faults.drop_replies > 0
+            or faults.error_code is not MotorFault.NONE
+            or faults.freeze
+            or faults.jump_rad
+            or faults.delay_s > 0.0
+        ):
+            return False
+        b = self.body
+        s, k, normals, left = b.period_inputs(drive_frame.NORMALS_PER_FRAME)
+        (pw_biceps_s, current_biceps_a), (pw_triceps_s, current_triceps_a) = self.outputs.muscle_outputs(
+            b.time_s
+        )
+        special, seen, left, set_point, reading = drive_frame.set_point(
+            data, self._reply_data, self._ranges, self._tops, self._drive_constants, self.motor_id,
+            TEMPERATURE_C, pw_biceps_s, pw_triceps_s, current_biceps_a, current_triceps_a, s, k, normals,
+            left,
+        )  # fmt: skip
+        if special:
+            return False
+        self._set_point = set_point
+        self.last_command_s = b.time_s
+        b.period_done(seen, left)
+        self._frozen = reading
+        self._bus.send(data_frame(HOST_ID, bytes(self._reply_data)))
+        return True
+
+    def _answer(self, data: bytearray) -> None:
+        """Any frame, as the drive answers it (the compiled frame's reference)."""
+        try:
+            frame = self.codec.decode_command(data)
+        except ProtocolError:
+            self.frames_rejected += 1
+            return
+        if frame is Special.ENTER:
+            self.enabled = True
+            self.last_command_s = self.body.time_s
+            self.setpoint = MotorCommand()
+        elif frame is Special.EXIT:
+            self.enabled = False
+            self.setpoint = MotorCommand()
+        elif frame is Special.ZERO:
+            self.zero_offset_rad = self.mount.drive_rad(self.body.encoder_theta_rad)
+        elif isinstance(frame, MotorCommand):
+            self.setpoint = frame
+            self.last_command_s = self.body.time_s
+            if self.lockstep:
+                self.advance()
+        self._reply()
+
     def _reply(self) -> None:
         faults = self.faults
         if faults.drop_replies > 0:
@@ -157,7 +237,7 @@ class SimulatedMotorNode:
             return
         reading = self.body.sense()
         if faults.freeze and self._frozen is not None:
-            reading = self._frozen
+            reading = SensorReading(*self._frozen)
         self._frozen = reading
         if faults.jump_rad:
             reading = SensorReading(
@@ -170,7 +250,7 @@ class SimulatedMotorNode:
             mount.drive_rad(reading.theta_rad) - self.zero_offset_rad,
             mount.drive_velocity_rad_s(reading.theta_dot_rad_s),
             mount.drive_torque_nm(reading.tau_exo_nm),
-            30,
+            TEMPERATURE_C,
             faults.error_code,
         )
         msg = data_frame(HOST_ID, self.codec.encode_reply(reply))
@@ -191,26 +271,8 @@ class SimulatedMotorNode:
             self.catch_up()
             if self.serve_stimulator is not None:
                 self.serve_stimulator()  # what the host sent it before this command acts from now on
-            try:
-                frame = self.codec.decode_command(msg.data)
-            except ProtocolError:
-                self.frames_rejected += 1
-                return
-            if frame is Special.ENTER:
-                self.enabled = True
-                self.last_command_s = self.body.time_s
-                self.setpoint = MotorCommand()
-            elif frame is Special.EXIT:
-                self.enabled = False
-                self.setpoint = MotorCommand()
-            elif frame is Special.ZERO:
-                self.zero_offset_rad = self.mount.drive_rad(self.body.encoder_theta_rad)
-            elif isinstance(frame, MotorCommand):
-                self.setpoint = frame
-                self.last_command_s = self.body.time_s
-                if self.lockstep:
-                    self.advance()
-            self._reply()
+            if not (self._compiled and self.enabled and len(msg.data) == 8 and self._answered(msg.data)):
+                self._answer(msg.data)
         if self.reply_budget_s is not None:
             # a shared bus stamps a frame with the kernel's receive time, on the wall clock
             latency_s = time.time() - msg.timestamp

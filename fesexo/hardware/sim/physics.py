@@ -70,8 +70,11 @@ MUSCLE_STATE_SIZE = 7
     RIPPLE_PHASE,
     WINDOW_LENGTH,
     WINDOW_START,
-) = range(38)
-MUSCLE_CONSTANTS = WINDOW_START + 1  # first muscle's block; the second follows
+    NOISY,
+    VELOCITY_NOISE,
+    TORQUE_NOISE,
+) = range(41)
+MUSCLE_CONSTANTS = TORQUE_NOISE + 1  # first muscle's block; the second follows
 (
     SIGN,
     THRESHOLD,
@@ -113,6 +116,7 @@ RIPPLE_PERIODS_PER_TURN = 126.0  # the drive's torque ripple, AK80-6: 21 pole pa
 FULL_EXTENSION_RAD = math.radians(-90.0)
 FULL_FLEXION_RAD = math.radians(55.0)
 NORMALS_PER_PERIOD = 2  # the most standard normal draws one period takes (each muscle's noise)
+NORMALS_PER_READING = 2  # ... and one reading of the sensors (velocity and torque noise)
 
 
 @jit
@@ -552,3 +556,22 @@ def period(
         s[start + head] = round((s[LINK] + s[GAP]) / q) * q
         s[WINDOW_HEAD] = float((head + 1) % int(k[WINDOW_LENGTH]))
     return observe(s, k, left)
+
+
+@jit
+def sense(s: np.ndarray, k: np.ndarray, normals: np.ndarray, left: int) -> tuple[int, float, float, float]:
+    """The drive's readings now, with the normal draws left after them (at least NORMALS_PER_READING
+    left before): its encoder's quantized angle (rotor side), its velocity (the true one plus noise,
+    or with drive_estimates its own estimate) and its torque (the current it drove times the
+    datasheet constant, plus noise)."""
+    seen = observe(s, k, left)
+    theta, velocity, tau = seen[7], seen[8], seen[5]
+    if k[NOISY] == 0.0:
+        return left, theta, velocity, tau
+    if k[HAS_DRIVE] != 0.0:
+        velocity = velocity + 0.0
+    else:
+        left -= 1
+        velocity = velocity + k[VELOCITY_NOISE] * normals[left]
+    left -= 1
+    return left, theta, velocity, tau + k[TORQUE_NOISE] * normals[left]
