@@ -21,7 +21,7 @@ from numba import njit
 from fesexo import dynamics
 from fesexo.dynamics import FRICTION_TANH_GAIN, PlantParams
 
-jit = njit(cache=True, nogil=True)
+jit = njit(cache=True)  # compiled once, cached beside the module; the GIL kept (a call is ~2 µs)
 
 # --- the state array: the body, then each muscle's block, then the drive's velocity window and the
 # muscles' delay lines (their offsets are constants)
