@@ -54,6 +54,8 @@ CHECKLIST = (
     "joint limits checked",
 )
 
+MODEL_STEPS = ("gravity", "recruitment", "torque-map")  # what the controllers run on (the zero is the rig's)
+
 
 @dataclass
 class CalibrationResult:
@@ -114,6 +116,14 @@ def _calibrate(
             operator.say(f"{step} is already done; add --redo to repeat it", "warning")
             result.remaining = [s for s in STEPS if s not in done]
             return result
+        if step in done and step in MODEL_STEPS and (attempts := len(session.trials())):
+            # the trials ran on this step's models: replacing them would lose what they ran with
+            raise ConfigError(
+                f"{subject} has {attempts} trial attempt{'s' if attempts > 1 else ''} recorded with this "
+                f"calibration: redoing {step} would replace the {step} they ran with",
+                hint="keep this session as it is; to calibrate the subject afresh, start a new session "
+                f"(e.g. fesexo calibrate --subject {subject}-2)",
+            )
         todo = [step]
     else:
         todo = [s for s in STEPS if s not in done]

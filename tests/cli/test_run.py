@@ -212,3 +212,46 @@ def test_after_a_power_cycle_run_refuses_until_the_joint_is_zeroed_again(
     ran = CliRunner().invoke(app, args, env={"COLUMNS": "300"})
     assert ran.exit_code == 0, ran.output[-3000:]
     assert [(c, s) for c, s, _ in _trials(path)] == [("pd", "complete")]
+
+
+def test_a_model_step_cannot_be_redone_once_trials_ran_on_it_but_the_zero_can(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    """Redoing gravity, recruitment or the torque map after a trial would replace the models the trial
+    ran with: refused with one line, exit 2, the file untouched. Re-zeroing the joint (the rig's, after
+    a power cycle) stays allowed."""
+    subject = SUBJECTS[3]
+    sessions = _copy(calibrated, subject, tmp_path)
+    path = sessions / f"{subject}.h5"
+    run = ["run", "--subject", subject, "--sessions", str(sessions), "--condition", "pd"]
+    assert CliRunner().invoke(app, run).exit_code == 0
+    before = path.read_bytes()
+    for step in ("gravity", "recruitment", "torque-map"):
+        redo = [
+            "calibrate",
+            "--subject",
+            subject,
+            "--sessions",
+            str(sessions),
+            "--step",
+            step,
+            "--redo",
+            "--yes",
+        ]
+        refused = CliRunner().invoke(app, redo, env={"COLUMNS": "300"})
+        assert refused.exit_code == 2, refused.output
+        assert f"redoing {step} would replace the {step} they ran with" in refused.output
+        assert f"--subject {subject}-2" in refused.output
+        assert path.read_bytes() == before
+    rezero = [
+        "calibrate",
+        "--subject",
+        subject,
+        "--sessions",
+        str(sessions),
+        "--step",
+        "zero",
+        "--redo",
+        "--yes",
+    ]
+    assert CliRunner().invoke(app, rezero).exit_code == 0
