@@ -115,6 +115,14 @@ def _link_same(trials: h5py.Group, g: h5py.Group, name: str, digest: str) -> boo
     return False
 
 
+def _map_points(group: h5py.Group, muscle: str, theta_rad: Any, max_torque_nm: Any) -> h5py.Group:
+    """One muscle's torque-map points under ``group`` (the finished step's and the kept visits' layout)."""
+    g = group.create_group(muscle)
+    _dataset(g, "theta", theta_rad, "rad")
+    _dataset(g, "max_torque", max_torque_nm, "N*m")
+    return g
+
+
 def _replace_group(f: h5py.File, path: str) -> h5py.Group:
     """An empty group at this path (a redone step replaces what the step wrote before)."""
     if path in f:
@@ -813,9 +821,7 @@ class Session:
             group = _replace_group(f, _IN_PROGRESS_GROUPS["torque-map"])
             _dataset(group, "order", order_rad, "rad")
             for muscle in theta_rad:
-                g = group.create_group(muscle)
-                _dataset(g, "theta", theta_rad[muscle], "rad")
-                _dataset(g, "max_torque", max_torque_nm[muscle], "N*m")
+                _map_points(group, muscle, theta_rad[muscle], max_torque_nm[muscle])
 
         self._atomic(write)
 
@@ -851,9 +857,7 @@ class Session:
             group = _replace_group(f, _STEP_GROUPS["torque-map"])
             _dataset(group, "order", order_rad, "rad")
             for muscle, r in muscles.items():
-                g = group.create_group(muscle)
-                _dataset(g, "theta", r.theta_rad, "rad")
-                _dataset(g, "max_torque", r.max_torque_nm, "N*m")
+                g = _map_points(group, muscle, r.theta_rad, r.max_torque_nm)
                 _write_tree(g.create_group("fit"), r.fit)
             group.attrs["complete"] = True
             _delete(f, _IN_PROGRESS_GROUPS["torque-map"])
