@@ -226,8 +226,9 @@ def test_a_model_step_cannot_be_redone_once_trials_ran_on_it_but_the_zero_can(
     run = ["run", "--subject", subject, "--sessions", str(sessions), "--condition", "pd"]
     assert CliRunner().invoke(app, run).exit_code == 0
     before = path.read_bytes()
-    for step in ("gravity", "recruitment", "torque-map"):
-        redo = [
+
+    def redo(step: str) -> list[str]:
+        return [
             "calibrate",
             "--subject",
             subject,
@@ -238,20 +239,11 @@ def test_a_model_step_cannot_be_redone_once_trials_ran_on_it_but_the_zero_can(
             "--redo",
             "--yes",
         ]
-        refused = CliRunner().invoke(app, redo, env={"COLUMNS": "300"})
+
+    for step in ("gravity", "recruitment", "torque-map"):
+        refused = CliRunner().invoke(app, redo(step), env={"COLUMNS": "300"})
         assert refused.exit_code == 2, refused.output
         assert f"redoing {step} would replace the {step} they ran with" in refused.output
         assert f"--subject {subject}-2" in refused.output
         assert path.read_bytes() == before
-    rezero = [
-        "calibrate",
-        "--subject",
-        subject,
-        "--sessions",
-        str(sessions),
-        "--step",
-        "zero",
-        "--redo",
-        "--yes",
-    ]
-    assert CliRunner().invoke(app, rezero).exit_code == 0
+    assert CliRunner().invoke(app, redo("zero")).exit_code == 0

@@ -394,12 +394,11 @@ def _held_or_moved(
 
 @jit
 def _stops_torque(theta: float, k: np.ndarray) -> float:
-    """fesexo.dynamics.stop_torque at rest (θ̇ = 0): the end stops' spring, zero inside them."""
+    """fesexo.dynamics.stop_torque at rest (θ̇ = 0, so no damping): the end stops' spring, zero
+    inside them."""
     over = max(theta - k[STOP_HI], 0.0)
     under = min(theta - k[STOP_LO], 0.0)
-    spring = -k[STOP_STIFFNESS] * (over + under)
-    engaged = min(1.0, (over - under) * 1e4)
-    return spring - k[STOP_DAMPING] * 0.0 * engaged
+    return -k[STOP_STIFFNESS] * (over + under)
 
 
 @jit
