@@ -93,6 +93,11 @@ def fit_sigmoid(
 
     The threshold is free (up to 10 µs below pw_min) because pw_min may be the device's smallest
     pulse width rather than the muscle's threshold. Returns (a N·m, b 1/s, c s, p0 s, rms N·m).
+
+    A ramp repeats each pulse width many times (the stimulator's 1 µs steps: a few dozen values in
+    16 000 samples), so the fit runs on each pulse width's mean torque weighted by √(its count): the
+    same sum of squares less a constant (the scatter about each mean), so the same minimum, at a
+    fraction of the cost.
     """
     pw_us = np.asarray(pw_s) * _US
     y = np.asarray(torque_nm, dtype=float)
@@ -100,6 +105,9 @@ def fit_sigmoid(
     keep = pw_us >= lo_us - 1e-9
     pw_us, y = pw_us[keep], y[keep]
     span = hi_us - lo_us
+    levels_us, level_of, count = np.unique(pw_us, return_inverse=True, return_counts=True)
+    level_mean = np.bincount(level_of, weights=y) / count
+    weight = np.sqrt(count)
 
     def model(p: np.ndarray, x_pw: np.ndarray) -> np.ndarray:
         a, b, c, p0 = p
@@ -107,6 +115,9 @@ def fit_sigmoid(
 
     def residual(p: np.ndarray) -> np.ndarray:
         return model(p, pw_us) - y
+
+    def level_residual(p: np.ndarray) -> np.ndarray:
+        return weight * (model(p, levels_us) - level_mean)
 
     top = max(float(np.percentile(y, 99)), 1e-3)
     best = None
@@ -116,7 +127,7 @@ def fit_sigmoid(
         for c0 in (0.3 * span, 0.5 * span, 0.8 * span):
             for shift in (0.0, 3.0):
                 start = np.clip([1.2 * top, b0, c0 + shift, lo_us - shift], lower, upper)
-                sol = least_squares(residual, start, bounds=(lower, upper))
+                sol = least_squares(level_residual, start, bounds=(lower, upper))
                 if best is None or sol.cost < best.cost:
                     best = sol
     assert best is not None

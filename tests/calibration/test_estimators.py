@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.optimize import least_squares
 
 from fesexo.calibration.gravity import GravityModel
 from fesexo.calibration.recruitment import (
     RecruitmentCurve,
     deconvolve,
+    fit_sigmoid,
     fit_twitch,
     step_response,
     train_response,
@@ -89,6 +91,52 @@ def test_the_recruitment_inverse_never_leaves_zero_or_pw_min_to_pw_max(
     assert pw == 0.0 or curve.pw_min_s < pw <= curve.pw_max_s
     if activation >= 1.0:
         assert pw == pytest.approx(curve.pw_max_s, abs=1e-12)
+
+
+def test_the_sigmoid_fit_is_the_least_squares_fit_of_every_ramp_sample() -> None:
+    """The fit runs on each pulse width's mean torque (a ramp repeats each one hundreds of times); its
+    answer must be the per-sample least-squares minimum, also when the levels are unevenly counted."""
+    rng = np.random.default_rng(7)
+    levels_us = np.arange(20.0, 46.0)
+    pw_s = np.repeat(levels_us, rng.integers(100, 1000, levels_us.size)) * 1e-6
+    true = 1.4 / (1 + np.exp(-0.3e6 * (pw_s - 18e-6 - 12e-6))) - 1.4 / (1 + np.exp(0.3e6 * 12e-6))
+    torque_nm = true + rng.normal(0.0, 0.08, pw_s.size) * (1.0 + 3.0 * (pw_s > 35e-6))
+    a, b, c, p0, rms = fit_sigmoid(pw_s, torque_nm, 20e-6, 45e-6)
+
+    x_us, y = pw_s * 1e6, torque_nm
+
+    def per_sample(p: np.ndarray) -> np.ndarray:
+        return (
+            np.where(
+                x_us > p[3],
+                p[0] / (1 + np.exp(-p[1] * (x_us - p[3] - p[2]))) - p[0] / (1 + np.exp(p[1] * p[2])),
+                0.0,
+            )
+            - y
+        )
+
+    fitted = np.array([a, b / 1e6, c * 1e6, p0 * 1e6])
+    refined = least_squares(per_sample, fitted, x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    assert refined.cost == pytest.approx(0.5 * np.sum(per_sample(fitted) ** 2), rel=1e-9)
+    grid_us = np.linspace(20.0, 45.0, 60)
+    fit_curve = RecruitmentCurve(20e-6, 45e-6, 0.06, 0.08, 0.03, a, b, c, p0)
+    refined_curve = RecruitmentCurve(
+        20e-6,
+        45e-6,
+        0.06,
+        0.08,
+        0.03,
+        refined.x[0],
+        refined.x[1] * 1e6,
+        refined.x[2] / 1e6,
+        refined.x[3] / 1e6,
+    )
+    np.testing.assert_allclose(
+        fit_curve._torque(grid_us * 1e-6 - p0),
+        refined_curve._torque(grid_us * 1e-6 - refined.x[3] / 1e6),
+        atol=1e-6,
+    )
+    assert rms == pytest.approx(np.sqrt(np.mean(per_sample(fitted) ** 2)), rel=1e-12)
 
 
 def test_recruitment_curve_rebuilds_from_numbers_only() -> None:
