@@ -206,25 +206,31 @@ class ControlLoop:
 
     def _run(self, n: int, rec: Recording, state: JointState, torque: TorqueLaw, pulses: PulseLaw | None,
              after: IdleWork | None) -> Recording:  # fmt: skip
-        sup = self.supervisor
+        # the loop's names, bound once (a sample costs about 25 µs in lockstep: lookups show)
+        sup, period_s = self.supervisor, self.period_s
+        fes_every, keepalive_every = self.fes_every, self.keepalive_every
+        command_torque = sup.command_torque
+        times, thetas, theta_dots = rec.t, rec.theta, rec.theta_dot
+        tau_exos, tau_cmds = rec.tau_exo, rec.tau_cmd
+        pws_biceps, pws_triceps = rec.pw_biceps, rec.pw_triceps
         pw = {"biceps": 0.0, "triceps": 0.0}
         next_tick = time.perf_counter()
         self.samples_done = 0
         for k in range(n):
-            t = k * self.period_s
-            if pulses is not None and k % self.fes_every == 0:
+            t = k * period_s
+            if pulses is not None and k % fes_every == 0:
                 pw = sup.set_pulse_widths(pulses(t, state))
-            elif pulses is None and k % self.keepalive_every == 0:
+            elif pulses is None and k % keepalive_every == 0:
                 sup.keep_alive()
             tau = torque(t, state)
-            state = sup.command_torque(tau)
-            rec.t[k], rec.theta[k], rec.theta_dot[k] = t, state.theta_rad, state.theta_dot_rad_s
-            rec.tau_exo[k], rec.tau_cmd[k] = state.tau_exo_nm, tau
-            rec.pw_biceps[k], rec.pw_triceps[k] = pw.get("biceps", 0.0), pw.get("triceps", 0.0)
+            state = command_torque(tau)
+            times[k], thetas[k], theta_dots[k] = t, state.theta_rad, state.theta_dot_rad_s
+            tau_exos[k], tau_cmds[k] = state.tau_exo_nm, tau
+            pws_biceps[k], pws_triceps[k] = pw.get("biceps", 0.0), pw.get("triceps", 0.0)
             if after is not None:
                 after(t, state)
             if self.paced:
-                next_tick += self.period_s
+                next_tick += period_s
                 late = time.perf_counter() - next_tick
                 if late < 0.0:
                     time.sleep(-late)

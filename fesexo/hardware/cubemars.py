@@ -186,7 +186,7 @@ class MitCodec:
         t = self.torque.encode(reply.torque_nm)
         return bytes(reply_bytes(reply.motor_id, p, v, t, reply.temperature_c, int(reply.fault)))
 
-    def decode_reply(self, data: bytes) -> MotorReply:
+    def decode_reply(self, data: bytes | bytearray) -> MotorReply:
         """A drive's reply; 6 bytes at least (temperature and error byte optional)."""
         n = len(data)
         if not 6 <= n <= 8:
@@ -233,6 +233,6 @@ def encode_reply(reply: MotorReply, m: MotorModel) -> bytes:
     return codec(m).encode_reply(reply)
 
 
-def decode_reply(data: bytes, m: MotorModel) -> MotorReply:
+def decode_reply(data: bytes | bytearray, m: MotorModel) -> MotorReply:
     """A drive's reply; 6 bytes at least (temperature and error byte optional)."""
     return codec(m).decode_reply(data)

@@ -52,7 +52,7 @@ def _drive(protocol: Protocol, compiled: bool) -> list[tuple[object, ...]]:
                     exo.command_torque(float(rng.uniform(-3.0, 3.0)) + math.sin(k / 30.0))
                 body = rig.body
                 state = (body.theta_rad, body.link_theta_rad, body.time_s, body.fes_torque_nm())
-                seen.append((exo.last_reply, rig.motor.setpoint, *state))
+                seen.append((exo.last_reply, exo.last_reply_s, rig.motor.setpoint, *state))
         finally:
             devices.close()
     return seen

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fesexo.hardware.sim.wire import SimulatedCanBus
+from fesexo.hardware.sim.wire import SimulatedCanBus, data_frame
 
 
 @pytest.fixture
@@ -86,3 +86,28 @@ def test_a_received_frame_is_the_sent_frame_in_every_field_but_its_stamp(
     finally:
         a.shutdown()
         b.shutdown()
+
+
+@given(st.integers(0, 0x7FF), st.binary(max_size=8))
+def test_a_frame_sent_as_its_id_and_bytes_arrives_as_the_same_frame_sent_whole(
+    arbitration_id: int, payload: bytes
+) -> None:
+    """send_data (a simulated drive's reply, built once) delivers what send(data_frame(...)) does, to a
+    queue and to a handler, and neither keeps the sender's buffer (the drive reuses it)."""
+    handled: list[can.Message] = []
+    queue_node = SimulatedCanBus("wire-data")
+    handler_node = SimulatedCanBus("wire-data", handler=handled.append)
+    sender = SimulatedCanBus("wire-data", clock=lambda: 3.0)
+    try:
+        buffer = bytearray(payload)
+        sender.send_data(arbitration_id, buffer)
+        sender.send(data_frame(arbitration_id, bytes(payload)))
+        by_data, whole = queue_node.recv(timeout=0.1), queue_node.recv(timeout=0.1)
+        assert by_data is not None and whole is not None
+        assert by_data.equals(whole) and by_data.is_rx and by_data.timestamp == 3.0
+        assert handled[0].equals(handled[1])
+        buffer[:] = bytes(len(buffer))  # the sender's next reply, in the same buffer
+        assert bytes(by_data.data) == bytes(handled[0].data) == payload
+    finally:
+        for node in (queue_node, handler_node, sender):
+            node.shutdown()

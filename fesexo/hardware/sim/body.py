@@ -298,7 +298,13 @@ class Body:
         s[ph.THETA] = s[ph.LINK] = theta
         self.time_s = 0.0
         self._fill_window()
-        self._recording: list[tuple[float, ...]] | None = None  # RECORDED rows
+        self._recording: list[tuple[float, float]] | None = None  # (time, forearm angle) after each step
+        self._recorded_state: list[np.ndarray] = []  # ... and the state at _RECORDED_AT then
+        # the state a recording keeps: each muscle's torque, then its fitness, gain and potentiation
+        self._recorded_at = np.array(
+            [ph.TAU_BI, ph.TAU_TRI]
+            + [m._at + f for m in self.muscles.values() for f in (ph.FITNESS, ph.GAIN, ph.POTENTIATION)]
+        )
 
     def _fill_window(self, reading_rad: float | None = None) -> None:
         """The drive's velocity window holds only this encoder reading (the arm still; none: the
@@ -401,18 +407,9 @@ class Body:
         self._seen = seen
         self._normals.left = draws_left
         self.time_s += self.dt_s
-        if self._recording is not None:
-            bi, tri, s = self.muscles["biceps"], self.muscles["triceps"], self._s
-            self._recording.append(
-                (
-                    self.time_s,
-                    seen[1],
-                    float(s[ph.TAU_BI]),
-                    float(s[ph.TAU_TRI]),
-                    bi.torque_scale,
-                    tri.torque_scale,
-                )
-            )
+        if self._recording is not None:  # its torque scales are worked out when it stops
+            self._recording.append((self.time_s, seen[1]))
+            self._recorded_state.append(self._s[self._recorded_at])
 
     def _through_gear(self, tau_motor_nm: float) -> float:
         """Transmission: the torque that reaches the link now for this motor torque (see
@@ -423,14 +420,18 @@ class Body:
 
     def start_recording(self) -> float:
         """Keep the simulator's truth after every step from now on (RECORDED); the time it starts."""
-        self._recording = []
+        self._recording, self._recorded_state = [], []
         return self.time_s
 
     def stop_recording(self) -> dict[str, np.ndarray]:
         """The truth after each step since ``start_recording``: RECORDED names → arrays."""
-        rows = np.array(self._recording or [], dtype=float).reshape(-1, len(RECORDED))
-        self._recording = None
-        return {name: rows[:, i] for i, name in enumerate(RECORDED)}
+        head = np.array(self._recording or [], dtype=float).reshape(-1, 2)
+        state = np.array(self._recorded_state, dtype=float).reshape(-1, len(self._recorded_at))
+        self._recording, self._recorded_state = None, []
+        # MuscleState.torque_scale, each step: fitness × gain × (1 + potentiation)
+        scale = [state[:, i] * state[:, i + 1] * (1.0 + state[:, i + 2]) for i in (2, 5)]
+        columns = (head[:, 0], head[:, 1], state[:, 0], state[:, 1], *scale)
+        return dict(zip(RECORDED, columns, strict=True))
 
     def sense(self) -> SensorReading:
         """The drive's readings now (fesexo.hardware.sim.physics.sense)."""

@@ -113,6 +113,13 @@ class SimulatedMotorNode:
         else:
             self._bus = bus
             self._notifier = can.Notifier(bus, [self._on_frame], timeout=0.05)
+        wire = self._bus
+        # how the compiled frame's reply leaves: built once on the simulated wire
+        self._send_reply: Callable[[int, bytearray], None] = (
+            wire.send_data
+            if isinstance(wire, SimulatedCanBus)
+            else lambda arbitration_id, data: wire.send(data_frame(arbitration_id, bytes(data)))
+        )
 
     @property
     def setpoint(self) -> MotorCommand:
@@ -204,7 +211,7 @@ class SimulatedMotorNode:
         self.last_command_s = b.time_s
         b.period_done(seen, left)
         self._frozen = reading
-        self._bus.send(data_frame(HOST_ID, bytes(self._reply_data)))
+        self._send_reply(HOST_ID, self._reply_data)
         return True
 
     def _answer(self, data: bytearray) -> None:

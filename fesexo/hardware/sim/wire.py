@@ -71,14 +71,30 @@ class SimulatedCanBus(VirtualBus):
         """To every other node on the channel: a handler reads the frame itself before send returns,
         a queue gets its own copy (timestamped now, marked received)."""
         self._check_if_open()
+        self._to_others(msg, 0, b"", timeout)
+
+    def send_data(self, arbitration_id: int, data: bytes | bytearray) -> None:
+        """``send(data_frame(arbitration_id, data))`` for a frame this node builds itself (a simulated
+        drive's reply, one a millisecond): a queue gets it built once, stamped and marked received,
+        instead of built and then copied."""
+        self._check_if_open()
+        self._to_others(None, arbitration_id, data, None)
+
+    def _to_others(
+        self, msg: can.Message | None, arbitration_id: int, data: bytes | bytearray, timeout: float | None
+    ) -> None:
+        """The frame ``msg``, or (if None) the standard-id data frame ``arbitration_id``/``data``, to
+        every node on the channel but this one."""
         timestamp = self.clock()
         for inbox in self.channel:
             if inbox is self.queue:
                 continue
             if isinstance(inbox, _SynchronousInbox):
-                inbox.handle(msg)
-            else:
+                inbox.handle(msg if msg is not None else data_frame(arbitration_id, bytes(data)))
+            elif msg is not None:
                 inbox.put(_received_copy(msg, timestamp, self.channel_id), block=True, timeout=timeout)
+            else:
+                inbox.put(_received_frame(timestamp, arbitration_id, data, self.channel_id))
 
 
 def data_frame(arbitration_id: int, data: bytes) -> can.Message:
@@ -94,6 +110,15 @@ def _received_copy(msg: can.Message, timestamp: float, channel: can.typechecking
         channel, msg.dlc, bytearray(msg.data), msg.is_fd, True, msg.bitrate_switch,
         msg.error_state_indicator,
     )  # fmt: skip
+
+
+def _received_frame(
+    timestamp: float, arbitration_id: int, data: bytes | bytearray, channel: can.typechecking.Channel
+) -> can.Message:
+    """A standard-id data frame as a receiving node gets it (what _received_copy makes of a
+    data_frame), built once."""
+    return can.Message(timestamp, arbitration_id, False, False, False, channel, None, bytearray(data),
+                       False, True)  # fmt: skip
 
 
 class _SynchronousInbox:
