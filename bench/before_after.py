@@ -4,9 +4,11 @@ mpc-fes ≥ 12×, a calibration ≤ 10 s).
 
 The earlier revision's package is exported with ``git archive`` into bench/.work/ (gitignored).
 Each round runs every condition's trial once in a fresh process of each tree, alternating which
-tree goes first, so both meet the machine's same minutes; each tree then calibrates one fresh
-virtual subject. Trials run on the calibrated subject B01 (bench/common.py), the same session for
-both trees, so their samples are compared too: the speed work must not change a number.
+tree goes first, so both meet the machine's same minutes. Trials run on the calibrated subject B01
+(bench/common.py), the same session for both trees, so their samples are compared too: the speed
+work must not change a number. Each round also calibrates one fresh virtual subject in each tree
+(alternating): what the calibrations measured is compared bit for bit; the activations of their
+fitted recruitment curves, and the torque maps' points (scaled by those activations), are compared.
 
     python bench/before_after.py REVISION [--rounds 5]
 """
@@ -31,6 +33,7 @@ TARGETS = {"pd": 25.0, "mpc-fes": 12.0}
 CALIBRATION_TARGET_S = 10.0
 CALIBRATED = "G07"  # a virtual subject calibration succeeds on (some cannot feel enough below comfort)
 COMPARED = ("theta", "theta_dot", "tau_exo", "pw_biceps", "pw_triceps")
+MEASURED_RECRUITMENT = ("t_s", "pw_s", "tau_exo_nm", "theta_rad", "ramp_raw_nm")  # what a sequence recorded
 
 
 def _child(tree: str, what: str, session_path: str, out: str) -> None:
@@ -59,10 +62,24 @@ def _child(tree: str, what: str, session_path: str, out: str) -> None:
             arrays.update({f"{condition}/{k}": getattr(data, k) for k in COMPARED})
         np.savez(out + ".npz", **arrays)
     else:
+        from fesexo.calibration.recruitment import RecruitmentCurve
+
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
             calibrate(path_of(Path(tmp), CALIBRATED), CALIBRATED, protocol, Unattended())
             result["calibration_s"] = time.perf_counter() - start
+            # what the calibration measured, and the activation its fitted curves give
+            session = Session.open(path_of(Path(tmp), CALIBRATED), CALIBRATED)
+            arrays = {}
+            for muscle, record in session.recruitment().items():
+                curve = RecruitmentCurve.from_dict(record.fit)
+                grid = np.linspace(curve.pw_min_s, curve.pw_max_s, 200)
+                arrays.update({f"{muscle}/{k}": getattr(record, k) for k in MEASURED_RECRUITMENT})
+                arrays[f"fit/{muscle}/activation"] = curve.predict(grid)
+            for muscle, points in session.torque_maps().items():  # its torques are scaled by the curve
+                arrays[f"{muscle}/map_theta_rad"] = points.theta_rad
+                arrays[f"fit/{muscle}/map_max_torque_nm"] = points.max_torque_nm
+            np.savez(out + ".npz", **arrays)
     Path(out).write_text(json.dumps(result), encoding="utf-8")
 
 
@@ -97,10 +114,9 @@ def _run(tree: Path, what: str, session_path: Path) -> dict[str, Any]:
             env=env,
         )
         figures: dict[str, Any] = json.loads(Path(out).read_text(encoding="utf-8"))
-        if what == "trials":
-            import numpy as np
+        import numpy as np
 
-            figures["_arrays"] = dict(np.load(out + ".npz"))
+        figures["_arrays"] = dict(np.load(out + ".npz"))
     return figures
 
 
@@ -129,9 +145,32 @@ def main() -> None:
                 speeds[name][c].append(figures[c])
         identical &= all(np.array_equal(arrays["before"][k], arrays["after"][k]) for k in arrays["before"])
         print(f"round {r + 1}/{args.rounds}: trials done", flush=True)
-    calibration = {}
-    for name in trees:
-        calibration[name] = _run(trees[name], "calibration", session_path)["calibration_s"]
+    calibration: dict[str, list[float]] = {t: [] for t in trees}
+    measured_identical, activation_gap, map_gap = True, 0.0, 0.0
+    for r in range(args.rounds):
+        order = list(trees) if r % 2 == 0 else list(reversed(trees))
+        arrays = {}
+        for name in order:
+            figures = _run(trees[name], "calibration", session_path)
+            arrays[name] = figures.pop("_arrays")
+            calibration[name].append(figures["calibration_s"])
+        before, after = arrays["before"], arrays["after"]
+        measured_identical &= before.keys() == after.keys() and all(
+            np.array_equal(before[k], after[k]) for k in before if not k.startswith("fit/")
+        )
+        activation_gap = max(
+            [activation_gap]
+            + [float(np.max(np.abs(before[k] - after[k]))) for k in before if k.endswith("/activation")]
+        )
+        map_gap = max(
+            [map_gap]
+            + [
+                float(np.max(np.abs(before[k] - after[k]) / np.abs(before[k])))
+                for k in before
+                if k.endswith("/map_max_torque_nm")
+            ]
+        )
+        print(f"round {r + 1}/{args.rounds}: calibrations done", flush=True)
     rows = []
     results: dict[str, object] = {"revision": args.revision, "rounds": args.rounds, "identical": identical}
     for c in CONDITIONS:
@@ -146,15 +185,23 @@ def main() -> None:
         rows,
     )
     table(
-        "virtual calibration (one fresh subject each)",
-        ["tree", "wall s", "target s"],
-        [[name, s, CALIBRATION_TARGET_S] for name, s in calibration.items()],
+        f"virtual calibration of {CALIBRATED} (median and worst of {args.rounds}, fresh processes)",
+        ["tree", "wall s", "worst s", "target s"],
+        [[name, statistics.median(s), max(s), CALIBRATION_TARGET_S] for name, s in calibration.items()],
     )
     print("every trial's samples identical before and after:", identical)
+    print("every calibration measurement identical before and after:", measured_identical)
+    print(f"largest activation difference of the fitted recruitment curves: {activation_gap:.2g}")
+    print(f"largest relative difference of the torque maps' points (scaled by the curves): {map_gap:.2g}")
     results["calibration_s"] = calibration
+    results["calibration_measurements_identical"] = measured_identical
+    results["recruitment_activation_gap"] = activation_gap
+    results["torque_map_relative_gap"] = map_gap
     save("before_after", results)
     if not identical:
         raise SystemExit("the trials' samples differ between the trees")
+    if not measured_identical:
+        raise SystemExit("the calibrations measured different numbers in the two trees")
 
 
 if __name__ == "__main__":
