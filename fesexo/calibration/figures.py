@@ -44,7 +44,9 @@ def recruitment_figure(path: Path, analyses: dict[str, SequenceAnalysis]) -> Pat
             grid * 1e6, c.predict(grid), "k-", label=f"sigmoid fit (T_p = {c.time_to_peak_s * 1e3:.0f} ms)"
         )
         ax.set(xlabel="pulse width (µs)", ylabel="activation", title=muscle, ylim=(-0.1, 1.2))
-        ax.legend(fontsize=8, markerscale=8)
+        # upper left: the activation is near zero at short pulse widths, so that corner is empty
+        # ("best" would test each of the ramps' 64 000 points against each spot: 0.2 s a figure)
+        ax.legend(fontsize=8, markerscale=8, loc="upper left")
     fig.savefig(path, dpi=110)
     return path
 
