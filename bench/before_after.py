@@ -120,6 +120,12 @@ def _run(tree: Path, what: str, session_path: Path) -> dict[str, Any]:
     return figures
 
 
+def _round(trees: dict[str, Path], what: str, session_path: Path, r: int) -> dict[str, dict[str, Any]]:
+    """One round: ``what`` in a fresh process of each tree, the first tree first in even rounds."""
+    order = list(trees) if r % 2 == 0 else list(reversed(trees))
+    return {name: _run(trees[name], what, session_path) for name in order}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("revision", help="the earlier revision (a commit, tag or branch)")
@@ -136,25 +142,20 @@ def main() -> None:
     speeds: dict[str, dict[str, list[float]]] = {t: {c: [] for c in CONDITIONS} for t in trees}
     identical = True
     for r in range(args.rounds):
-        order = list(trees) if r % 2 == 0 else list(reversed(trees))
-        arrays = {}
-        for name in order:
-            figures = _run(trees[name], "trials", session_path)
-            arrays[name] = figures.pop("_arrays")
+        figures = _round(trees, "trials", session_path, r)
+        arrays = {name: f.pop("_arrays") for name, f in figures.items()}
+        for name, f in figures.items():
             for c in CONDITIONS:
-                speeds[name][c].append(figures[c])
+                speeds[name][c].append(f[c])
         identical &= all(np.array_equal(arrays["before"][k], arrays["after"][k]) for k in arrays["before"])
         print(f"round {r + 1}/{args.rounds}: trials done", flush=True)
     calibration: dict[str, list[float]] = {t: [] for t in trees}
     measured_identical, activation_gap, map_gap = True, 0.0, 0.0
     for r in range(args.rounds):
-        order = list(trees) if r % 2 == 0 else list(reversed(trees))
-        arrays = {}
-        for name in order:
-            figures = _run(trees[name], "calibration", session_path)
-            arrays[name] = figures.pop("_arrays")
-            calibration[name].append(figures["calibration_s"])
-        before, after = arrays["before"], arrays["after"]
+        figures = _round(trees, "calibration", session_path, r)
+        before, after = (figures[name].pop("_arrays") for name in ("before", "after"))
+        for name, f in figures.items():
+            calibration[name].append(f["calibration_s"])
         measured_identical &= before.keys() == after.keys() and all(
             np.array_equal(before[k], after[k]) for k in before if not k.startswith("fit/")
         )
