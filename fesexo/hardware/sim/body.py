@@ -299,7 +299,7 @@ class Body:
         self.time_s = 0.0
         self._fill_window()
         self._recording: list[tuple[float, float]] | None = None  # (time, forearm angle) after each step
-        self._recorded_state: list[np.ndarray] = []  # ... and the state at _RECORDED_AT then
+        self._recorded_state: list[np.ndarray] = []  # ... and the state at _recorded_at then
         # the state a recording keeps: each muscle's torque, then its fitness, gain and potentiation
         self._recorded_at = np.array(
             [ph.TAU_BI, ph.TAU_TRI]
