@@ -85,6 +85,11 @@ class MotorFaultError(DeviceError):
         self.fault = fault
 
 
+def _from_drive(msg: can.Message, motor_id: int) -> bool:
+    """A reply of the drive: another node's frame (not our command's echo) whose first byte is its id."""
+    return msg.arbitration_id != motor_id and bool(msg.data) and msg.data[0] == motor_id
+
+
 class ExoDrive:
     """Enable, command torque and read back the joint state, disable.
 
@@ -109,6 +114,9 @@ class ExoDrive:
         self.last: JointState | None = None  # the last reply on the joint (None before a zero)
         self.last_reply: MotorReply | None = None  # ... and as the drive sent it
         self.last_reply_s = 0.0  # the bus's receive timestamp of that reply (its interface's time base)
+        # exchanges that timed out: their replies may still come, and an MIT reply carries no sequence
+        # number, so each later exchange would read the reply before its own (see _drop_stale_replies)
+        self.unanswered = 0
 
     def open(self) -> None:
         if self._bus is None:
@@ -138,11 +146,12 @@ class ExoDrive:
         while True:
             msg = bus.recv(timeout=timeout_s)
             if msg is None:
+                self.unanswered += 1
                 raise DeviceError(
                     f"no reply from motor {motor_id} within {self.reply_timeout_s * 1e3:.0f} ms",
                     hint="check the motor's power, id and CAN connection",
                 )
-            if msg.arbitration_id == motor_id or not msg.data or msg.data[0] != motor_id:
+            if not _from_drive(msg, motor_id):
                 timeout_s = max(deadline - time.perf_counter(), 0.0)
                 continue  # our own frame or another node's traffic
             reply: MotorReply = self.codec.decode_reply(msg.data)  # it copies the bytes it reads
@@ -152,6 +161,21 @@ class ExoDrive:
             if reply.fault is not MotorFault.NONE:
                 raise MotorFaultError(reply.fault)
             return reply
+
+    def _drop_stale_replies(self) -> None:
+        """Before the motor is armed or its position read: discard the replies still queued (those
+        of exchanges that timed out, and any left unread), waiting while late ones are owed (a reply
+        timeout at most), so every exchange from here on reads its own reply. Not on the way to the
+        safe state: a release must not wait."""
+        bus, motor_id = self.bus, self.rig.motor_id
+        deadline = time.perf_counter() + self.reply_timeout_s
+        while (left_s := deadline - time.perf_counter()) > 0.0:
+            msg = bus.recv(timeout=left_s if self.unanswered else 0.0)
+            if msg is None:
+                break
+            if _from_drive(msg, motor_id):
+                self.unanswered = max(self.unanswered - 1, 0)
+        self.unanswered = 0  # what has not come by now is taken as lost
 
     def _on_joint(self, reply: MotorReply) -> JointState:
         z = self.zero
@@ -176,6 +200,7 @@ class ExoDrive:
             raise DeviceError(
                 "the drive's raw position is read with the motor released", hint="disable the drive first"
             )
+        self._drop_stale_replies()
         return [self._exchange(cubemars.EXIT_MOTOR_MODE).position_rad for _ in range(readings)]
 
     def enable(self) -> JointState:
@@ -187,6 +212,7 @@ class ExoDrive:
                 "the exoskeleton joint has no zero for this drive: refusing to arm",
                 hint="run the zeroing step (fesexo calibrate --step zero) at the reference posture",
             )
+        self._drop_stale_replies()
         state = self._joint_exchange(cubemars.ENTER_MOTOR_MODE)
         self.enabled = True
         return state

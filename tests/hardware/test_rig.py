@@ -267,6 +267,29 @@ def test_lost_can_replies_trip(bench: Bench) -> None:
     _assert_safe(bench, "device")
 
 
+@pytest.mark.parametrize("wait_s", [0.6, 0.0], ids=["arrived before re-arming", "still on their way"])
+def test_replies_that_came_too_late_are_not_taken_for_later_exchanges_replies(
+    bench: Bench, wait_s: float
+) -> None:
+    """Replies later than the timeout arrive after their exchanges failed (MIT replies carry no
+    sequence number): once the rig is re-armed, every exchange reads its own reply, not the one
+    before it, whether the late replies came before the operator re-armed or come while arming."""
+    exo, rig = bench.devices.exo, bench.rig
+    _hold(bench, 20)
+    rig.motor.faults.delay_s = 0.9  # later than the lockstep reply timeout (0.5 s)
+    with pytest.raises(SafetyStop, match="no reply"):
+        _hold(bench, 5)
+    assert not rig.motor.enabled  # the safe state's release reached the drive (its replies late too)
+    rig.motor.faults.delay_s = 0.0
+    time.sleep(wait_s)  # the late replies (the set-point's and the release's) arrive, or are coming
+    bench.supervisor.arm(bench.rig.protocol.stimulation.frequency_hz)
+    time.sleep(0.6)  # a late reply still owed has come by now (lockstep time stands still meanwhile)
+    for _ in range(5):
+        bench.supervisor.command_torque(0.0)
+        assert exo.last_reply_s == rig.now()  # stamped as the drive sent it, this period
+    assert exo.unanswered == 0
+
+
 def test_motor_error_code_trips(bench: Bench) -> None:
     bench.rig.motor.faults.error_code = MotorFault.OVER_TEMPERATURE
     with pytest.raises(SafetyStop, match="over temperature"):
