@@ -61,3 +61,31 @@ def test_the_compiled_body_ends_every_period_exactly_where_its_python_source_doe
     assert len(compiled) == len(interpreted) == 7 * 1200
     for period, (a, b) in enumerate(zip(compiled, interpreted, strict=True)):
         assert a == b, f"period {period} differs"
+
+
+# a wall-clock rig entered in a fresh process, its clock keeper held back, so that nothing but
+# entering it can have run a period: which compiled functions are loaded, and the body's state
+ENTERED = r"""
+import json
+from fesexo.hardware.sim import physics as ph
+from fesexo.hardware.sim.rig import SimulatedRig
+from fesexo.protocol import load_protocol
+
+rig = SimulatedRig(load_protocol(), "S41", clock="realtime")
+rig._keep_time = lambda: None  # no period of the clock's own
+before = (rig.body._s.tolist(), rig.body._normals.left, rig.body.time_s)
+with rig:
+    loaded = sorted(f.__name__ for f in vars(ph).values() if getattr(f, "signatures", None))
+    after = (rig.body._s.tolist(), rig.body._normals.left, rig.body.time_s)
+print(json.dumps({"loaded": loaded, "unchanged": before == after}))
+"""
+
+
+def test_a_wall_clock_rig_has_its_physics_loaded_before_a_host_commands_it() -> None:
+    # loading the compiled period inside a host's first commanded period took 4-8 ms from numba's
+    # cache (seconds to compile without one): a served rig's first reply after its first arming came
+    # later than the host waits, and every fresh served rig stopped its first calibration
+    out = subprocess.run([sys.executable, "-c", ENTERED], capture_output=True, text=True, check=True)
+    entered = json.loads(out.stdout)
+    assert {"period", "sense", "through_gear", "muscle_torque"} <= set(entered["loaded"])
+    assert entered["unchanged"]  # loading them ran no period of the rig's own body

@@ -394,6 +394,20 @@ class Body:
         self.period_done(seen, seen[0])
         return seen[1], seen[2]
 
+    def warm_up(self) -> None:
+        """Run once each compiled function a wall-clock rig calls, on copies of this body's state, so
+        that loading them (from numba's cache, or compiling them) happens now, not inside the first
+        periods a host commands: there it took 4–8 ms, and the first reply after a served rig's first
+        arming came later than the host waits. The body, its time and its random draws are untouched."""
+        s, k = self._s.copy(), self._k.copy()
+        draws = np.zeros(max(ph.NORMALS_PER_PERIOD, ph.NORMALS_PER_READING))
+        ph.observe(s, k, len(draws))
+        ph.sense(s, k, draws, len(draws))
+        ph.through_gear(0.0, s, k)
+        for m in self.muscles.values():
+            ph.muscle_torque(0.0, 0.0, s, k, m._index)
+        ph.period(s, k, 0.0, 0.0, 0.0, 0.0, 0.0, draws, len(draws))
+
     def period_inputs(self, draws: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """For a compiled caller running ``physics.period`` itself (the simulated drive's frame): the
         state, the constants, the normal draws and how many are left (at least ``draws``)."""

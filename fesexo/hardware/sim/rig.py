@@ -213,6 +213,7 @@ class SimulatedRig:
         self._switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.clock_mode == "realtime":
+            self.body.warm_up()  # the physics loaded before the clock starts, not in a host's period
             self._t0 = time.monotonic()
             self._keeper = threading.Thread(target=self._keep_time, name="sim-body", daemon=True)
             self._keeper.start()
