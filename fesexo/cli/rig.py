@@ -192,6 +192,8 @@ def serve(
         # over it stalls the drive's replies for 0.1–0.3 s, longer than a host waits for one
         freeze_interpreter()
         info, exo = rig.describe(), protocol.rig.exo
+        # the viewer at the lowest priority: at normal priority, on two cores without SCHED_FIFO, a
+        # viewer's receiving competes with this rig and its host, and it stopped most wall-clock trials
         bus = bus_config(info["can_interface"], info["can_channel"])
         viewer_args = f"-i {bus['interface']} -c {bus['channel']}" + (
             f" --bus-kwargs port={bus['port']}" if "port" in bus else ""
@@ -208,7 +210,7 @@ def serve(
                 f'connect with [rig] kind = "hardware", [rig.exo] interface = "{info["can_interface"]}", '
                 f'channel = "{info["can_channel"]}", [rig.stimulator] port = "{info["stimulator"]}" '
                 f"(or --can-interface, --can-channel, --stimulator-port on calibrate, run and rig check); "
-                f"watch the wire with: python -m can.viewer {viewer_args}"
+                f"watch the wire with: nice -n 19 python -m can.viewer {viewer_args}"
             ),
             soft_wrap=True,
         )

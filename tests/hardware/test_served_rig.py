@@ -2,8 +2,8 @@
 
 The served rig puts its drive on python-can's udp_multicast (which processes of one host share) and
 its stimulator on a pty; `fesexo calibrate` and `fesexo run` reach it with `rig.kind = "hardware"`,
-exactly as they would reach a real rig, the wiring given on their command line. A python-can bus of
-this test on the same group sees the traffic, as `python -m can.viewer` would.
+exactly as they would reach a real rig, the wiring given on their command line. python-can's own
+logger on the same group records the traffic, as `rig serve` says to watch it.
 """
 
 from __future__ import annotations
@@ -110,6 +110,33 @@ def served(protocol: Protocol, tmp_path: Path) -> Iterator[Served]:
 
 
 LATE_REPORT_WAIT_S = 2.0  # the served rig prints what it sent late within 0.2 s
+# reruns end this long after the test starts: past it, the last stop stands. The longest command
+# (the calibration after the gravity step, ~90 s once its armed parts are kept) and the two short
+# ones after it still end within pytest's 600 s timeout
+RERUN_WINDOW_S = 420.0
+LOWEST_PRIORITY = 19  # the nice value of the test's wire observers
+
+
+def _observing(served: Served, log: Path) -> subprocess.Popen[str]:
+    """python-can's own logger on the served channel, as `rig serve` says to watch it, at the lowest
+    CPU priority: on two cores an observer at normal priority competes with the rig's two
+    processes, and where SCHED_FIFO is not permitted it stopped most wall-clock trials (README)."""
+    logger = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", *served.viewer_args, "-f", str(log)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    os.setpriority(os.PRIO_PROCESS, logger.pid, LOWEST_PRIORITY)  # while it still imports
+    return logger
+
+
+def _frames_logged(logger: subprocess.Popen[str], log: Path) -> list[can.Message]:
+    """Ctrl-C the logger; the frames it wrote."""
+    logger.send_signal(signal.SIGINT)
+    out, _ = logger.communicate(timeout=15)
+    assert log.exists(), out
+    return list(can.ASCReader(str(log)))
 
 
 def _stopped_by_the_clock(done: subprocess.CompletedProcess[str], served: Served, reports: int) -> bool:
@@ -129,11 +156,15 @@ def _stopped_by_the_clock(done: subprocess.CompletedProcess[str], served: Served
     return served.late_reports() > reports  # else the drive answered in time and the reply was lost
 
 
-def _resuming(served: Served, *args: str, answers: str = "") -> subprocess.CompletedProcess[str]:
+def _resuming(
+    served: Served, *args: str, answers: str = "", until: float
+) -> subprocess.CompletedProcess[str]:
     """A wizard command, rerun as an operator would when the wall clock stopped it (the supervisor
     stopping the rig then is the envelope working): the rerun resumes where it stopped, after a
-    pause (Backoff). What the test asserts of the command's result is unchanged."""
-    backoff = Backoff()
+    pause (Backoff), until the monotonic time ``until`` (the test's one window for reruns, shared by
+    its commands, so a long bad spell ends in this test's own failure, which lists the stops, not
+    in pytest's timeout). What the test asserts of the command's result is unchanged."""
+    backoff = Backoff(window_s=until - time.monotonic())
     while True:
         reports = served.late_reports()
         done = fesexo_cli(*args, answers=answers)
@@ -175,43 +206,37 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     ).save(tmp_path / "lab.toml")
     sessions = tmp_path / "sessions"
     common = ["--subject", SUBJECT, "--protocol", str(hardware), "--sessions", str(sessions), "--yes"]
-    heard: list[can.Message] = []
-    listener = can.Bus(**bus_config("udp_multicast", served.group))  # what can.viewer would see
-    notifier = can.Notifier(listener, [heard.append])
+    until = time.monotonic() + RERUN_WINDOW_S
+    gravity_log = tmp_path / "gravity.asc"
+    logger = _observing(served, gravity_log)  # what can.logger (or can.viewer) sees of the first step
     try:
         # a calibration step (the zero comes first), then the rest: a person answers the comfort
         # questions on a hardware rig, --yes or not (here: yes to each)
-        gravity = _resuming(served, "calibrate", *common, "--step", "gravity", *served.wiring())
+        gravity = _resuming(served, "calibrate", *common, "--step", "gravity", *served.wiring(), until=until)
         assert gravity.returncode == 0, served.why(gravity)
         assert "joint zeroed at 0°" in gravity.stdout or "done so far: zero" in gravity.stdout
     finally:
-        notifier.stop()
-        listener.shutdown()
+        heard = _frames_logged(logger, gravity_log)
     # 1 kHz command and reply through the gravity holds, to the drive and from it
     assert len(heard) > 5_000
     assert {0, protocol.rig.exo.motor_id} <= {m.arbitration_id for m in heard}
-    # (the listener is gone before the longest step: on two cores its receiving competes with the
-    # rig's loops for the CPU; python-can's logger watches the trial below)
-    rest = _resuming(served, "calibrate", *common, *served.wiring(), answers=_comfort_answers(protocol))
+    # (no observer through the longest step: it would compete with the rig's loops for the CPU)
+    answers = _comfort_answers(protocol)
+    rest = _resuming(served, "calibrate", *common, *served.wiring(), answers=answers, until=until)
     assert rest.returncode == 0, served.why(rest)
     assert "calibration of S41 complete" in rest.stdout
-    # python-can's own logger on the channel, as the served rig says to watch it
     logged = tmp_path / "trial.asc"
-    logger = subprocess.Popen(
-        [sys.executable, "-m", "can.logger", *served.viewer_args, "-f", str(logged)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    logger = _observing(served, logged)
     try:
-        checked = _resuming(served, "rig", "check", "--protocol", str(hardware), "--yes", *served.wiring())
+        checked = _resuming(
+            served, "rig", "check", "--protocol", str(hardware), "--yes", *served.wiring(), until=until
+        )
         assert checked.returncode == 0, served.why(checked)
         assert "held" in checked.stdout and "acknowledged" in checked.stdout
-        trial = _resuming(served, "run", *common, "--condition", "pd", *served.wiring())
+        trial = _resuming(served, "run", *common, "--condition", "pd", *served.wiring(), until=until)
         assert trial.returncode == 0, served.why(trial)
     finally:
-        logger.send_signal(signal.SIGINT)
-        logger.communicate(timeout=15)
+        logged_frames = _frames_logged(logger, logged)
     session = Session.open(sessions / f"{SUBJECT}.h5")
     info = session.trials()[-1]  # (an attempt a deadline stop aborted stays in the file, as aborted)
     assert info.condition == "pd" and info.status == "complete"
@@ -223,7 +248,6 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     assert "connected" in kinds and "joint-zero" in kinds
     connected = [d for _, k, d in session.events() if k == "connected"]
     assert all(f"udp_multicast:{served.group}" in d and served.port in d for d in connected)
-    logged_frames = list(can.ASCReader(str(logged)))
     assert len(logged_frames) > 20_000  # the rig check and the trial, as can.logger saw them
     assert {0, protocol.rig.exo.motor_id} <= {m.arbitration_id for m in logged_frames}
 
