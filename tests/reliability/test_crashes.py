@@ -171,3 +171,18 @@ def test_ctrl_c_while_fesexo_starts_is_one_line_and_exit_130(delay_s: float, tmp
     assert proc.returncode == 130, (proc.returncode, err)
     assert "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and "SIGINT" in err, err
+
+
+def test_a_signal_after_the_command_has_ended_leaves_its_exit_status() -> None:
+    """Ctrl-C while fesexo exits (its output written, the interpreter finalizing): the command's own
+    exit status, not a death by signal (−2: before, 48 of 60 such signals killed it)."""
+    for delay_s in np.linspace(0.0, 0.03, 12):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fesexo", "--version"], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+        assert proc.stdout is not None
+        assert os.read(proc.stdout.fileno(), 100).startswith(b"fesexo ")  # done: it is exiting
+        time.sleep(float(delay_s))
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, (delay_s, proc.returncode, err)
