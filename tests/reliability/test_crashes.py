@@ -174,8 +174,9 @@ def test_ctrl_c_while_fesexo_starts_is_one_line_and_exit_130(delay_s: float, tmp
 
 
 def test_a_signal_after_the_command_has_ended_leaves_its_exit_status() -> None:
-    """Ctrl-C while fesexo exits (its output written, the interpreter finalizing): the command's own
-    exit status, not a death by signal (−2: before, 48 of 60 such signals killed it)."""
+    """Ctrl-C as fesexo ends (its output written): the command's own one-line stop and 130 if it came
+    before the command returned, else the command's exit status, never a death by signal (−2:
+    before, 48 of 60 such signals killed it while the interpreter exited)."""
     for delay_s in np.linspace(0.0, 0.03, 12):
         proc = subprocess.Popen(
             [sys.executable, "-m", "fesexo", "--version"], stdout=subprocess.PIPE, stderr=subprocess.PIPE
@@ -185,4 +186,7 @@ def test_a_signal_after_the_command_has_ended_leaves_its_exit_status() -> None:
         time.sleep(float(delay_s))
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
-        assert proc.returncode == 0, (delay_s, proc.returncode, err)
+        if proc.returncode == 130:  # the command had not returned yet: its guard's stop
+            assert len(err.strip().splitlines()) == 1 and b"SIGINT" in err, err
+        else:
+            assert proc.returncode == 0, (delay_s, proc.returncode, err)
