@@ -147,3 +147,30 @@ def test_a_session_another_process_is_recording_is_refused_in_one_line(tmp_path:
     # the lock ends with its holder: now the same command records the session
     with store_module.recording(sessions / "K01.h5"):
         pass
+
+
+def test_a_killed_writers_working_copy_is_removed_by_the_next_update_and_a_live_ones_is_kept(
+    protocol: Protocol, tmp_path: Path
+) -> None:
+    """A SIGKILL in the middle of an update leaves that writer's copy (as large as the file) behind."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "W01.h5"
+    store = Session.create(path, "W01", protocol, {"rig_kind": "sim"}, None)
+    gone = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    with subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"]) as living:
+        try:
+            killed = tmp_path / f".W01.h5.{int(gone.stdout)}.tmp"
+            writing = tmp_path / f".W01.h5.{living.pid}.tmp"
+            for copy in (killed, writing):
+                copy.write_bytes(path.read_bytes()[:1000])  # cut short where the kill landed
+            store.add_events([(1.0, "operator", "a note")])
+            assert not killed.exists()
+            assert writing.exists()  # another process's update in flight is never touched
+        finally:
+            living.kill()
+    with h5py.File(path, "r") as f:
+        assert f["events/kind"][()].tolist() == [b"operator"]

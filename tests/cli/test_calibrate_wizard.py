@@ -104,9 +104,10 @@ def test_killed_during_recruitment_resumes_there_without_repeating_gravity(tmp_p
     assert proc.stdout is not None
     deadline = time.monotonic() + 300
     for line in proc.stdout:
-        if "Step 4/5" in line or time.monotonic() > deadline:
+        # the biceps' thresholds are found: its conditioning, trains and ramps follow (about 1 s here)
+        if "biceps: pw_min" in line or time.monotonic() > deadline:
             break
-    time.sleep(2.0)  # well inside the recruitment sequence
+    time.sleep(0.3)  # inside the biceps' stimulation sequence, well before the step ends
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     path = tmp_path / "S22.h5"
@@ -114,10 +115,12 @@ def test_killed_during_recruitment_resumes_there_without_repeating_gravity(tmp_p
         assert f["calibration/gravity"].attrs["complete"]
         assert "calibration/recruitment" not in f
     gravity_before = _digest(path, "calibration/gravity")
-    assert not list(tmp_path.glob(".*.tmp"))
+    # a SIGKILL during a durable update leaves that writer's working copy, never another's
+    assert {p.name for p in tmp_path.glob(".*.tmp")} <= {f".S22.h5.{proc.pid}.tmp"}
 
     rerun = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=600, check=False)
     assert rerun.returncode == 0, rerun.stdout[-3000:]
+    assert not list(tmp_path.glob(".*.tmp"))  # the next writer removed the killed writer's copy
     assert "done so far: zero, gravity" in rerun.stdout
     assert "Step 3/5" not in rerun.stdout and "Step 4/5" in rerun.stdout
     assert _digest(path, "calibration/gravity") == gravity_before
