@@ -33,6 +33,7 @@ from fesexo.control.mpc import (
     VectorFunction,
     discretized_plant,
     read_solution,
+    shared_step,
     solver_for,
 )
 from fesexo.dynamics import MuscleDynamics, PlantParams, activation_zoh
@@ -89,21 +90,27 @@ class DelayAwareMPC:
         # packed request: θ, θ̇, e, r_exo, τ_exo_prev, θ_d (n+1), θ̇_d (n+1), G_bi (n), G_tri (n),
         # model error (n), activation state (4), in flight (D_bi + D_tri), commanded (2), warm (nz)
         self._nw = 5 + 2 * (n + 1) + 3 * n + 4 + sum(self.delays) + 2 + self._nz
+        key = ("delay-aware", plant, s, muscles, self.fes_block)
+        self._step = shared_step(key, s.solver, self._build_step)
+
+    def _build_step(self) -> VectorFunction:
+        """The solve as one CasADi function of the packed request."""
+        n = self._n
         qp, predicted = self._qp()
-        self._solver = solver_for(s, qp)
+        solver = solver_for(self.settings, qp)
         w = ca.SX.sym("w", self._nw)
         p, lbz, ubz, z0 = self._prepare(w)
         prepare = ca.Function("delay_mpc_prepare", [w], [p, lbz, ubz, z0])
         w_mx = ca.MX.sym("w", self._nw)
         p_mx, lbz_mx, ubz_mx, z0_mx = prepare(w_mx)
-        z = self._solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx)["x"]
+        z = solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx)["x"]
         # warm start: the exo torque one sample on, its last value repeated; the held activations as
         # they were (a block is longer than the sample the plan moves on by)
         blocks = [z[1:n], z[n - 1], z[n:]]
         violation = ca.fmax(ca.mmax(lbz_mx - z), ca.mmax(z - ubz_mx))
         first = ca.vertcat(z[0], z[n], z[n + self._nalpha[0]])
         outputs = ca.vertcat(first, *blocks, predicted(z, p_mx), z[0:n], violation)
-        self._step = VectorFunction(ca.Function("delay_mpc_step", [w_mx], [outputs]))
+        return VectorFunction(ca.Function("delay_mpc_step", [w_mx], [outputs]))
 
     def _qp(self) -> tuple[dict[str, Any], ca.Function]:
         """The condensed QP, and the FES torque it predicts at each step as a function of (z, p)."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -144,6 +145,29 @@ class VectorFunction:
         return self._res.copy()
 
 
+# Only these solvers' solves are a function of their arguments alone: CasADi's OSQP keeps its workspace
+# and warm-starts from its last solve, so a shared one would make a trial's numbers depend on the trial
+# the process ran before it.
+STATELESS_SOLVERS = frozenset({"daqp", "qrqp", "ipopt", "sqp"})
+BUILT_STEPS_KEPT = 8
+_BUILT_STEPS: dict[tuple[Any, ...], VectorFunction] = {}  # oldest first
+
+
+def shared_step(key: tuple[Any, ...], solver: str, build: Callable[[], VectorFunction]) -> VectorFunction:
+    """The MPC step ``build`` makes, built once per process for its ``key`` (everything it is made of):
+    a schedule builds each condition's once, where each build takes about 0.1 s. A stateful solver's
+    is built anew each time."""
+    if solver not in STATELESS_SOLVERS:
+        return build()
+    step = _BUILT_STEPS.get(key)
+    if step is None:
+        step = build()
+        if len(_BUILT_STEPS) >= BUILT_STEPS_KEPT:
+            del _BUILT_STEPS[next(iter(_BUILT_STEPS))]
+        _BUILT_STEPS[key] = step
+    return step
+
+
 @dataclass
 class LinearMPC:
     """One MPC instance per trial: call ``solve`` every T_s with the state and the reference ahead."""
@@ -157,30 +181,35 @@ class LinearMPC:
 
     def __post_init__(self) -> None:
         s, n = self.settings, self.settings.horizon
-        nx, nu = _NX, _NU
         self._shift = CostShift(s)
         # dense solvers take the condensed QP, sparse ones the multiple-shooting QP
-        self._nzx = 0 if s.solver in CONDENSED_SOLVERS else (n + 1) * nx
-        self._n, self._nz = n, self._nzx + n * nu
-        qp, qp_constraints = self._qp(s, n)
-        self._solver = solver_for(s, qp)
-        self._ng = int(qp["g"].shape[0])
+        self._nzx = 0 if s.solver in CONDENSED_SOLVERS else (n + 1) * _NX
+        self._n, self._nz = n, self._nzx + n * _NU
         # packed input: x (2), e, u_prev (2), r_exo, θ_d (n+1), θ̇_d (n+1), lo (n), hi (n), warm (nz)
         self._nw = 6 + 2 * (n + 1) + 2 * n + self._nz
+        # the step depends on nothing else: the trials of one condition of a session share it
+        self._step = shared_step(("linear", self.plant, s, self.with_fes), s.solver, self._build_step)
+
+    def _build_step(self) -> VectorFunction:
+        """The solve as one CasADi function of the packed input (about 0.1 s to build)."""
+        s, n, nx, nu = self.settings, self._n, _NX, _NU
+        qp, qp_constraints = self._qp(s, n)
+        solver = solver_for(s, qp)
+        ng = int(qp["g"].shape[0])
         w = ca.SX.sym("w", self._nw)
         p, lbz, ubz, z0 = self._prepare(w)
         prepare = ca.Function("mpc_prepare", [w], [p, lbz, ubz, z0])
         w_mx = ca.MX.sym("w", self._nw)
         p_mx, lbz_mx, ubz_mx, z0_mx = prepare(w_mx)
-        zero_g = ca.DM.zeros(self._ng)
-        z = self._solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx, lbg=zero_g, ubg=zero_g)["x"]
+        zero_g = ca.DM.zeros(ng)
+        z = solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx, lbg=zero_g, ubg=zero_g)["x"]
         off = self._nzx
         states = [z[nx:off], z[off - nx : off]] if off else []
         shifted = ca.vertcat(*states, z[off + nu :], z[self._nz - nu :])
         violation = ca.fmax(ca.mmax(lbz_mx - z), ca.mmax(z - ubz_mx))
-        if self._ng:  # multiple shooting: the dynamics must hold too
+        if ng:  # multiple shooting: the dynamics must hold too
             violation = ca.fmax(violation, ca.norm_inf(qp_constraints(z, p_mx)))
-        self._step = VectorFunction(
+        return VectorFunction(
             ca.Function("mpc_step", [w_mx], [ca.vertcat(z[off : off + nu], shifted, violation)])
         )
 

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fesexo.control import mpc as mpc_module
 from fesexo.control.allocation import FesAllocator
 from fesexo.control.mpc import LinearMPC, VectorFunction
 from fesexo.control.pd import FesProportional, PDController
@@ -115,3 +116,59 @@ def test_a_buffered_casadi_function_gives_what_the_function_gives_in_a_new_array
     np.testing.assert_array_equal(second, np.asarray(f(np.asarray(x[::-1]))).ravel())
     with pytest.raises(ValueError):
         buffered(np.zeros(4))  # an input of another size is refused, not truncated
+
+
+def _requests(seed: int, horizon: int, count: int = 40) -> list[np.ndarray]:
+    """MPC requests along a sine reference from noisy states (as a trial asks them)."""
+    rng = np.random.default_rng(seed)
+    ahead = np.arange(horizon + 1)
+    return [
+        LinearMPC.pack(
+            0.3 * np.sin(i / 10) + rng.normal(0.0, 0.02),
+            rng.normal(0.0, 0.1),
+            0.3 * np.sin((i + ahead) / 10),
+            0.03 * np.cos((i + ahead) / 10),
+            -0.5 * np.ones(horizon),
+            1.5 * np.ones(horizon),
+        )
+        for i in range(count)
+    ]
+
+
+@pytest.mark.parametrize("solver", ["daqp", "qrqp", "osqp", "ipopt", "sqp"])
+def test_a_trials_mpc_solves_do_not_depend_on_the_trials_the_process_ran_before(
+    protocol: Protocol, solver: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A session's numbers must not depend on whether its trials ran in one process or one per command."""
+    settings_ = protocol.control.mpc.model_copy(update={"solver": solver})
+    plant = PlantParams(0.06, 3.0, -0.6, 0.05, 0.1)
+    before = LinearMPC(plant, settings_, with_fes=True)
+    for request in _requests(1, settings_.horizon):
+        before.solve_packed(request)
+    after = [
+        LinearMPC(plant, settings_, with_fes=True).solve_packed(r) for r in _requests(2, settings_.horizon)
+    ]
+    monkeypatch.setattr(mpc_module, "_BUILT_STEPS", {})  # a process that has built nothing yet
+    alone = [
+        LinearMPC(plant, settings_, with_fes=True).solve_packed(r) for r in _requests(2, settings_.horizon)
+    ]
+    assert [(r.tau_exo_nm, r.tau_fes_nm, r.success) for r in after] == [
+        (r.tau_exo_nm, r.tau_fes_nm, r.success) for r in alone
+    ]
+
+
+def test_a_schedules_mpc_is_built_once_per_condition(
+    protocol: Protocol, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Building the horizon QP and its solver takes about 0.1 s, as long as a third of a trial's solves."""
+    monkeypatch.setattr(mpc_module, "_BUILT_STEPS", {})
+    builds: list[str] = []
+    real = mpc_module.solver_for
+    monkeypatch.setattr(mpc_module, "solver_for", lambda s, qp: builds.append(s.solver) or real(s, qp))
+    plant = PlantParams(0.06, 3.0, -0.6, 0.05, 0.1)
+    for _ in range(5):
+        for fes in (False, True):
+            LinearMPC(plant, protocol.control.mpc, with_fes=fes)
+    assert len(builds) == 2
+    LinearMPC(PlantParams(0.07, 3.0, -0.6, 0.05, 0.1), protocol.control.mpc, with_fes=True)  # another subject
+    assert len(builds) == 3

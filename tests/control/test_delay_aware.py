@@ -197,3 +197,24 @@ def test_the_delay_aware_controller_refuses_bad_params_naming_them(
 
     with pytest.raises(ValueError, match=message):
         DelayAwareMPCController.check_params(params)
+
+
+def test_a_trials_plans_do_not_depend_on_the_trials_the_process_ran_before(
+    protocol: Protocol, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Its built step is shared by the trials of a condition (see LinearMPC's own test): what a trial
+    plans after others is what it plans in a process of its own."""
+    from fesexo.control import mpc as mpc_module
+
+    targets = np.linspace(-0.7, 0.4, 12)
+    before = DelayAwareMPC(PLANT, protocol.control.mpc, MUSCLES)
+    for target in targets[::-1]:
+        before.solve(_request(before, -0.2, target, in_flight=(0.3, 0.1)))
+
+    def plans() -> list[tuple[float, ...]]:
+        mpc = DelayAwareMPC(PLANT, protocol.control.mpc, MUSCLES)
+        return [tuple(mpc.plan_exo_nm) for t in targets if mpc.solve(_request(mpc, 0.1, t)) is not None]
+
+    after = plans()
+    monkeypatch.setattr(mpc_module, "_BUILT_STEPS", {})  # a process that has built nothing yet
+    assert plans() == after and len(after) == len(targets)
