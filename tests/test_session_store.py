@@ -174,3 +174,25 @@ def test_a_killed_writers_working_copy_is_removed_by_the_next_update_and_a_live_
             living.kill()
     with h5py.File(path, "r") as f:
         assert f["events/kind"][()].tolist() == [b"operator"]
+
+
+def test_the_truth_is_read_by_name_and_an_unknown_name_is_refused(tmp_path: Path) -> None:
+    import numpy as np
+
+    from fesexo.workflow.trials import write_trial
+    from tests.analysis.synthetic import synthetic_trial
+
+    session = Session.create(tmp_path / "T01.h5", "T01", load_protocol(), {}, None)
+    data = synthetic_trial("pd", 0.01, 1.0, np.random.default_rng(0))
+    truth = {
+        name: np.linspace(0.0, i + 1.0, len(data.t)) for i, name in enumerate(store_module.TRUTH_DATASETS)
+    }
+    write_trial(session, 1, 0, data, [], truth=truth)
+    everything = session.trial_truth()["01"]
+    assert set(everything) == set(store_module.TRUTH_DATASETS)
+    some = session.trial_truth(("tau_triceps", "theta_forearm"))["01"]
+    assert set(some) == {"tau_triceps", "theta_forearm"}
+    for name, values in some.items():
+        assert np.array_equal(values, truth[name].astype(np.float32))
+    with pytest.raises(ValueError, match="no truth dataset 'tau_deltoid'"):
+        session.trial_truth(("tau_deltoid",))

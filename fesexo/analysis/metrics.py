@@ -79,6 +79,8 @@ class SubjectResults:
 
 
 TRIAL_ARRAYS = ("phase", "t", "theta", "theta_d", "tau_exo", "tau_fes_est", "tau_fes_delivered_est")
+# the simulator's truth the outcomes use: the forearm's own tracking error, the muscles' real opposition
+TRUTH_USED = ("theta_forearm", "tau_biceps", "tau_triceps")
 OPPOSING_MIN_NM = 0.05  # below this either torque counts as none
 
 
@@ -123,7 +125,7 @@ def read_subject(path: Path) -> SubjectResults:
         )
         infos = session.trials()
         samples = session.trial_arrays(TRIAL_ARRAYS) if infos else {}
-        truth = session.trial_truth() if infos else {}
+        truth = session.trial_truth(TRUTH_USED) if infos else {}
         for info in infos:
             if info.status != "complete":
                 results.aborted[info.condition] = results.aborted.get(info.condition, 0) + 1

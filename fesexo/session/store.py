@@ -677,12 +677,23 @@ class Session:
         with self._read() as f:
             return [_trial_info(name, g) for name, g in sorted(f["trials"].items())] if "trials" in f else []
 
+    def trial_statuses(self) -> list[tuple[int, str]]:
+        """(schedule slot, status) of every trial attempt in order: what resuming and progress reports
+        need, read without the rest of each attempt's attributes (a tenth of ``trials``' time)."""
+        with self._read() as f:
+            if "trials" not in f:
+                return []
+            return [
+                (int(g.attrs["schedule_index"]), _text(g.attrs["status"]))
+                for _, g in sorted(f["trials"].items())
+            ]
+
     def slot_status(self) -> dict[int, str]:
         """Per schedule slot, "complete" if any attempt completed, else the last attempt's status."""
         status: dict[int, str] = {}
-        for t in self.trials():
-            if status.get(t.schedule_index) != "complete":
-                status[t.schedule_index] = t.status
+        for slot, state in self.trial_statuses():
+            if status.get(slot) != "complete":
+                status[slot] = state
         return status
 
     def trial_arrays(
@@ -701,14 +712,17 @@ class Session:
                 for n, g in sorted(f["trials"].items())
             }
 
-    def trial_truth(self) -> dict[str, dict[str, np.ndarray]]:
-        """The simulator's truth at each simulated trial's samples, by attempt number (empty for a
-        real rig's trials and for files written before it was kept)."""
+    def trial_truth(self, names: tuple[str, ...] = tuple(TRUTH_DATASETS)) -> dict[str, dict[str, np.ndarray]]:
+        """The simulator's truth (those of TRUTH_DATASETS named) at each simulated trial's samples, by
+        attempt number (empty for a real rig's trials and for files written before it was kept)."""
+        unknown = set(names) - set(TRUTH_DATASETS)
+        if unknown:
+            raise ValueError(f"no truth dataset {sorted(unknown)[0]!r}; known: {', '.join(TRUTH_DATASETS)}")
         with self._read() as f:
             if "trials" not in f:
                 return {}
             return {
-                n: {k: g["truth"][k][()] for k in g["truth"]}
+                n: {k: g["truth"][k][()] for k in names if k in g["truth"]}
                 for n, g in sorted(f["trials"].items())
                 if "truth" in g
             }

@@ -89,7 +89,9 @@ def units_done(path: Path, subject: str) -> int:
         return 0
     try:
         session = Session.open(path, subject)
-        return len(session.steps_done()) + sum(1 for t in session.trials() if t.status == "complete")
+        return len(session.steps_done()) + sum(
+            1 for _, status in session.trial_statuses() if status == "complete"
+        )
     except (SessionError, OSError, KeyError):
         return 0
 
