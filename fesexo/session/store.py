@@ -679,7 +679,7 @@ class Session:
 
     def trial_statuses(self) -> list[tuple[int, str]]:
         """(schedule slot, status) of every trial attempt in order: what resuming and progress reports
-        need, read without the rest of each attempt's attributes (a tenth of ``trials``' time)."""
+        need, read without the rest of each attempt's attributes (a third of ``trials``' time)."""
         with self._read() as f:
             if "trials" not in f:
                 return []
@@ -700,9 +700,7 @@ class Session:
         self, names: tuple[str, ...] = tuple(TRIAL_DATASETS)
     ) -> dict[str, dict[str, np.ndarray]]:
         """The samples of every trial attempt (SI units, see TRIAL_DATASETS), by attempt number."""
-        unknown = set(names) - set(TRIAL_DATASETS)
-        if unknown:
-            raise ValueError(f"no trial dataset {sorted(unknown)[0]!r}; known: {', '.join(TRIAL_DATASETS)}")
+        _known(names, TRIAL_DATASETS, "trial")
         with self._read() as f:
             if "trials" not in f:
                 return {}
@@ -715,9 +713,7 @@ class Session:
     def trial_truth(self, names: tuple[str, ...] = tuple(TRUTH_DATASETS)) -> dict[str, dict[str, np.ndarray]]:
         """The simulator's truth (those of TRUTH_DATASETS named) at each simulated trial's samples, by
         attempt number (empty for a real rig's trials and for files written before it was kept)."""
-        unknown = set(names) - set(TRUTH_DATASETS)
-        if unknown:
-            raise ValueError(f"no truth dataset {sorted(unknown)[0]!r}; known: {', '.join(TRUTH_DATASETS)}")
+        _known(names, TRUTH_DATASETS, "truth")
         with self._read() as f:
             if "trials" not in f:
                 return {}
@@ -971,6 +967,13 @@ def _step(f: h5py.File, step: str) -> h5py.Group:
             hint=f"run it: fesexo calibrate --step {step}",
         )
     return f[_STEP_GROUPS[step]]
+
+
+def _known(names: tuple[str, ...], datasets: dict[str, str], what: str) -> None:
+    """Refuse a dataset name that is not one of ``datasets`` (a typo would read as nothing)."""
+    unknown = set(names) - set(datasets)
+    if unknown:
+        raise ValueError(f"no {what} dataset {sorted(unknown)[0]!r}; known: {', '.join(datasets)}")
 
 
 def _trial_info(name: str, g: h5py.Group) -> TrialInfo:
