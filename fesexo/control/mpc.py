@@ -149,7 +149,7 @@ class VectorFunction:
 # and warm-starts from its last solve, so a shared one would make a trial's numbers depend on the trial
 # the process ran before it.
 STATELESS_SOLVERS = frozenset({"daqp", "qrqp", "ipopt", "sqp"})
-BUILT_STEPS_KEPT = 8
+BUILT_STEPS_KEPT = 3  # a schedule's MPC conditions (mpc, mpc-fes, mpc-fes-da); 1.9 MiB each
 _BUILT_STEPS: dict[tuple[Any, ...], VectorFunction] = {}  # oldest first
 
 
