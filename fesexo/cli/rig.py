@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from pathlib import Path
@@ -214,7 +215,11 @@ def serve(
             ),
             soft_wrap=True,
         )
-        console.print(f"the rig's threads run under {scheduling}; press Ctrl-C to stop")
+        console.print(
+            f"the rig's threads run under {scheduling}; {gc.get_freeze_count()} objects of its start-up "
+            "kept out of garbage collection; press Ctrl-C to stop",
+            soft_wrap=True,
+        )
         console.file.flush()  # tools reading this through a pipe need the port path now
         late = 0
         try:

@@ -252,6 +252,18 @@ def test_a_served_rig_is_calibrated_and_run_through_the_hardware_path(
     assert {0, protocol.rig.exo.motor_id} <= {m.arbitration_id for m in logged_frames}
 
 
+def test_a_served_rig_keeps_its_start_up_out_of_garbage_collection(served: Served) -> None:
+    """A full pass over what the imports built stalls the drive's replies for 0.1-0.3 s, longer than a
+    host waits for one (10 ms): the served rig freezes it before any host connects."""
+    deadline = time.monotonic() + 30
+    while not (said := [line for line in served.lines if "kept out of garbage collection" in line]):
+        assert time.monotonic() < deadline, "".join(served.lines)
+        time.sleep(0.1)
+    match = re.search(r"; (\d+) objects of its start-up kept out of garbage collection", said[0])
+    assert match, said[0]
+    assert int(match.group(1)) > 10_000  # the interpreter, numpy, casadi, python-can, fesexo ...
+
+
 def test_a_wiring_override_on_a_simulated_rig_is_refused_in_one_line(tmp_path: Path) -> None:
     done = fesexo_cli("rig", "check", "--can-interface", "udp_multicast")
     assert done.returncode == 2
