@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from fesexo.control import mpc as mpc_module
 from fesexo.control.allocation import FesAllocator
-from fesexo.control.mpc import LinearMPC, VectorFunction
+from fesexo.control.mpc import PARAMETERS_BEFORE_REFERENCE, LinearMPC, VectorFunction, condensed_qp
 from fesexo.control.pd import FesProportional, PDController
 from fesexo.dynamics import PlantParams
 from fesexo.hardware.sim.physics import rk4_step
@@ -133,6 +133,59 @@ def _requests(seed: int, horizon: int, count: int = 40) -> list[np.ndarray]:
         )
         for i in range(count)
     ]
+
+
+def _horizon_cost(protocol: Protocol, u: ca.SX, p: ca.SX) -> ca.SX:
+    """The MPC's cost over the horizon, the states simulated forward from the inputs (the reference
+    the condensed QP must be the Hessian and gradient of)."""
+    s, n = protocol.control.mpc, protocol.control.mpc.horizon
+    x, e, u_prev = p[0:2], p[2], p[3:5]
+    ad, bd, cd = ca.reshape(p[5:9], 2, 2), ca.reshape(p[9:13], 2, 2), p[13:15]
+    th_d, thd_d, r_exo = p[15 : 16 + n], p[16 + n : 17 + 2 * n], p[17 + 2 * n]
+    cost = ca.SX(0)
+    for k in range(n):
+        uk = u[2 * k : 2 * k + 2]
+        x = ca.mtimes(ad, x) + ca.mtimes(bd, uk) + cd
+        e = s.forgetting_factor * e + s.sample_time_s * (x[0] - th_d[k + 1])
+        du = uk - (u_prev if k == 0 else u[2 * k - 2 : 2 * k])
+        cost += s.q_theta * (x[0] - th_d[k + 1]) ** 2 + s.q_theta_dot * (x[1] - thd_d[k + 1]) ** 2
+        cost += s.p_integral * e**2 + r_exo * uk[0] ** 2 + s.r_m_fes * uk[1] ** 2
+        cost += s.r_du_exo * du[0] ** 2 + s.r_du_fes * du[1] ** 2
+    return cost
+
+
+def test_the_condensed_qp_is_the_hessian_and_gradient_of_the_horizon_cost(protocol: Protocol) -> None:
+    """The default solver's QP is built from the prediction's structure, not by differentiating the cost:
+    it must be the same QP (to rounding) for any linearization, reference and input cost."""
+    n = protocol.control.mpc.horizon
+    p = ca.SX.sym("p", PARAMETERS_BEFORE_REFERENCE + 2 * (n + 1) + 1)
+    u = ca.SX.sym("u", 2 * n)
+    h_ref, g_ref = ca.hessian(_horizon_cost(protocol, u, p), u)
+    reference = ca.Function("reference", [p, u], [h_ref, g_ref])
+    condensed = ca.Function("condensed", [p], list(condensed_qp(protocol.control.mpc, n, p)))
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        values = rng.normal(0.0, 0.5, p.shape[0])
+        values[5:9] = np.eye(2).ravel() + rng.normal(0.0, 0.05, 4)  # Ad near identity, as over 10 ms
+        values[9:13] = rng.normal(0.0, 0.05, 4)
+        values[-1] = rng.uniform(0.0, 10.0)  # r_exo, shifted or not
+        h, g = (np.asarray(v) for v in reference(values, np.zeros(2 * n)))
+        h_new, g_new = (np.asarray(v) for v in condensed(values))
+        assert np.allclose(h_new, h, rtol=1e-10, atol=1e-10 * np.abs(h).max())
+        assert np.allclose(g_new.ravel(), g.ravel(), rtol=1e-10, atol=1e-10 * np.abs(g).max())
+
+
+def test_the_condensed_and_the_multiple_shooting_qp_plan_the_same_inputs(protocol: Protocol) -> None:
+    """DAQP on the condensed QP and qrqp on the multiple-shooting QP solve one problem two ways."""
+    plant = PlantParams(0.06, 3.0, -0.6, 0.05, 0.1)
+    settings_ = protocol.control.mpc
+    dense = LinearMPC(plant, settings_.model_copy(update={"solver": "daqp"}), with_fes=True)
+    sparse = LinearMPC(plant, settings_.model_copy(update={"solver": "qrqp"}), with_fes=True)
+    for request in _requests(3, settings_.horizon):
+        a, b = dense.solve_packed(request), sparse.solve_packed(request)
+        assert a.success and b.success
+        assert a.tau_exo_nm == pytest.approx(b.tau_exo_nm, abs=1e-5)
+        assert a.tau_fes_nm == pytest.approx(b.tau_fes_nm, abs=1e-5)
 
 
 @pytest.mark.parametrize("solver", ["daqp", "qrqp", "osqp", "ipopt", "sqp"])
