@@ -1,10 +1,11 @@
 """Killed at random moments, `fesexo calibrate` and `fesexo run` never lose a finished step or trial.
 
 Each round snapshots what the session file holds (a digest per finished calibration step and per
-trial), starts the command, kills it after a random delay (SIGKILL mostly; SIGINT and SIGTERM
-too), then checks that the file opens with plain h5py, that everything finished before is still
-there and unchanged, and that only a trial in progress can be missing or marked aborted. The
-next command resumes; at the end calibration and the trials asked for complete.
+trial), starts the command, kills it a random delay after it has begun its work (its first line
+printed; SIGKILL mostly, SIGINT and SIGTERM too), then checks that the file opens with plain h5py,
+that everything finished before is still there and unchanged, and that only a trial in progress can
+be missing or marked aborted. The next command resumes; at the end calibration and the trials asked
+for complete.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -73,20 +76,36 @@ def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
         return out
 
 
-def _start(args: list[str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
+def _start(args: list[str]) -> tuple[subprocess.Popen[str], threading.Event]:
+    """The command, and an event set once it has printed its first line: its imports are done and it
+    has begun its work. Its output is read to the end in a thread, so it never waits on a full pipe."""
+    proc = subprocess.Popen(
         [sys.executable, "-m", "fesexo", *args],
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
+        text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
+    begun = threading.Event()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for _line in proc.stdout:
+            begun.set()
+        begun.set()  # ended without a line
+
+    threading.Thread(target=read, daemon=True).start()
+    return proc, begun
 
 
 def _round(
     args: list[str], path: Path, delay_s: float, sig: signal.Signals
 ) -> tuple[int | None, dict[str, Any]]:
+    """One kill, ``delay_s`` after the command began its work (a kill timed from the process's start
+    would mostly land in its imports, which take longer than a trial)."""
     before = _snapshot(path)
-    proc = _start(args)
+    proc, begun = _start(args)
+    assert begun.wait(timeout=120), "the command printed nothing within 120 s"
     time.sleep(delay_s)
     proc.send_signal(sig)
     code = proc.wait(timeout=120)
@@ -101,38 +120,51 @@ def _round(
     return code, new
 
 
-def test_calibrate_and_run_survive_thirty_kills_and_resume(
-    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
-) -> None:
-    rng = np.random.default_rng(2026)
-    # calibration of a fresh subject, killed 12 times in its steps
-    sessions = tmp_path / "sessions"
-    sessions.mkdir()
+def _interleaved(kills: int, each: int) -> list[signal.Signals]:
+    """SIGKILLs with ``each`` SIGINT and SIGTERM spread among them (not all at the end, where the
+    command may have finished what it had to do)."""
+    gentle = [signal.SIGINT, signal.SIGTERM] * each
+    out: list[signal.Signals] = []
+    step = kills // len(gentle)
+    for sig in gentle:
+        out += [signal.SIGKILL] * step + [sig]
+    return out + [signal.SIGKILL] * (kills - step * len(gentle))
+
+
+def _kill_calibration(sessions: Path, rng: np.random.Generator) -> None:
+    """A fresh subject's calibration killed 12 times in its steps, then completed."""
     subject = "K01"
     cal_args = ["calibrate", "--subject", subject, "--sessions", str(sessions), "--yes"]
     path = sessions / f"{subject}.h5"
-    signals = [signal.SIGKILL] * 8 + [signal.SIGINT, signal.SIGTERM] * 2
+    signals = _interleaved(8, 2)
     for sig in signals:
-        code, _ = _round(cal_args, path, float(rng.uniform(1.5, 6.0)), sig)
+        code, _ = _round(cal_args, path, float(rng.uniform(0.5, 5.0)), sig)
         if sig != signal.SIGKILL and code not in (0,):
             assert code == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig]
+    reached = _snapshot(path)
+    assert "calibration/gravity" in reached, f"the kills never let a step finish: {sorted(reached)}"
     done = subprocess.run(
         [sys.executable, "-m", "fesexo", *cal_args], capture_output=True, text=True, check=False
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert all(g in _snapshot(path) for g in STEP_GROUPS)
-    # trials of a calibrated subject, killed 18 times during trials and their writing
-    subject = SUBJECTS[4]
-    shutil.copy(calibrated[subject][1], sessions / f"{subject}.h5")
+
+
+def _kill_trials(sessions: Path, source: Path, subject: str, rng: np.random.Generator) -> None:
+    """A calibrated subject's trials killed 18 times during trials and their writing, then resumed."""
+    shutil.copy(source, sessions / f"{subject}.h5")
     path = sessions / f"{subject}.h5"
     run_args = ["run", "--subject", subject, "--sessions", str(sessions), "--yes"]
-    signals = [signal.SIGKILL] * 12 + [signal.SIGINT, signal.SIGTERM] * 3
+    signals = _interleaved(12, 3)
+    finished = 0
     for sig in signals:
-        code, _new = _round(run_args, path, float(rng.uniform(2.0, 4.5)), sig)
+        code, new = _round(run_args, path, float(rng.uniform(0.2, 3.0)), sig)
+        finished += sum(status == "complete" for status, _ in new.values())
         if sig == signal.SIGINT and code is not None and code != 0:
             assert code == 130  # also while loading, before the rig is armed
         if sig == signal.SIGTERM and code is not None and code != 0:
             assert code == 143
+    assert finished >= 3, f"only {finished} trials finished between the kills: they missed the trials"
     done = subprocess.run(
         [sys.executable, "-m", "fesexo", *run_args, "--trials", "2"],
         capture_output=True,
@@ -140,7 +172,6 @@ def test_calibrate_and_run_survive_thirty_kills_and_resume(
         check=False,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    assert not list(sessions.glob(".*.tmp"))  # working copies of killed writers are cleaned up
     with h5py.File(path, "r") as f:
         trials = list(f["trials"].values())
         complete = [t for t in trials if t.attrs["status"] == "complete"]
@@ -150,6 +181,24 @@ def test_calibrate_and_run_survive_thirty_kills_and_resume(
         for t in trials:
             n = t["t"].shape[0]
             assert all(t[name].shape[0] == n for name in ("theta", "tau_exo", "phase"))
+
+
+def test_calibrate_and_run_survive_thirty_kills_and_resume(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], tmp_path: Path
+) -> None:
+    """The calibration's kills and the trials' run side by side (two subjects, one sessions folder),
+    each at moments drawn from its own seeded generator."""
+    sessions = tmp_path / "sessions"
+    sessions.mkdir()
+    subject = SUBJECTS[4]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        drills = [
+            pool.submit(_kill_calibration, sessions, np.random.default_rng(2026)),
+            pool.submit(_kill_trials, sessions, calibrated[subject][1], subject, np.random.default_rng(2027)),
+        ]
+        for drill in drills:
+            drill.result()
+    assert not list(sessions.glob(".*.tmp"))  # working copies of killed writers are cleaned up
 
 
 @pytest.mark.parametrize("delay_s", [0.12, 0.2, 0.3, 0.45, 0.7, 1.0, 1.6])
