@@ -105,7 +105,9 @@ def _round(
     would mostly land in its imports, which take longer than a trial)."""
     before = _snapshot(path)
     proc, begun = _start(args)
-    assert begun.wait(timeout=120), "the command printed nothing within 120 s"
+    if not begun.wait(timeout=120):
+        proc.kill()
+        raise AssertionError(f"fesexo {args[0]} printed nothing within 120 s")
     time.sleep(delay_s)
     proc.send_signal(sig)
     code = proc.wait(timeout=120)
