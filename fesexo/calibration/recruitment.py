@@ -84,6 +84,7 @@ def _sigmoid_us(x_us: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
 
 
 THRESHOLD_BELOW_PW_MIN_S = 10e-6  # how far below pw_min the true zero-torque threshold may lie
+SIGMOID_PARAMETERS = 4  # a, b, c and the threshold p0: a ramp over fewer pulse widths cannot fix them
 
 
 def fit_sigmoid(

@@ -27,6 +27,7 @@ from fesexo.calibration.procedures import (
     search_pulse_widths,
 )
 from fesexo.calibration.recruitment import (
+    SIGMOID_PARAMETERS,
     RecruitmentCurve,
     SequenceAnalysis,
     analyse_sequence,
@@ -278,6 +279,27 @@ def _gravity_step(protocol: Protocol, rig: ArmedRig, store: Session, operator: O
 
 
 def _pulse_width_range(
+    protocol: Protocol, muscle: str, rig: ArmedRig, sim: SimulatedRig | None, operator: Operator, subject: str
+) -> tuple[float, float]:
+    """The muscle's [pw_min, pw_max], searched or typed; a range of too few pulse widths for the curve
+    is said as a warning (the step goes on: stimulation stays within the range the subject accepted)."""
+    device = STIMULATOR_MODELS[protocol.rig.stimulator.kind]
+    pw_min, pw_max = _searched_or_typed(protocol, muscle, rig, sim, operator)
+    levels = device.pulse_width_steps(pw_max) - device.pulse_width_steps(pw_min) + 1
+    if levels < SIGMOID_PARAMETERS:
+        operator.say(
+            f"{muscle}: only {levels} pulse widths from pw_min to pw_max, too few to fix the recruitment "
+            f"curve's {SIGMOID_PARAMETERS} parameters, so its activations between them are a guess (the "
+            "first torque the exo measured came just below the comfort limit). Move the electrodes onto "
+            f"the motor point, or hold the arm where the muscle is stronger (calibration.recruitment."
+            f"hold_angle_deg.{muscle}), then redo the step (fesexo calibrate --subject {subject} --step "
+            "recruitment --redo)",
+            "warning",
+        )
+    return pw_min, pw_max
+
+
+def _searched_or_typed(
     protocol: Protocol, muscle: str, rig: ArmedRig, sim: SimulatedRig | None, operator: Operator
 ) -> tuple[float, float]:
     s = protocol.calibration.recruitment
@@ -348,7 +370,7 @@ def _recruitment_step(
             )
             continue
         rig.move(s.hold_angle_rad[muscle], protocol.calibration.gravity.move_s)
-        pw_min, pw_max = _pulse_width_range(protocol, muscle, rig, sim, operator)
+        pw_min, pw_max = _pulse_width_range(protocol, muscle, rig, sim, operator, store.subject_id)
 
         def sequence(
             progress: Callable[[float], None], m: str = muscle, a: float = pw_min, b: float = pw_max

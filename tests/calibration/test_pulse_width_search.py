@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import cast
 
 import numpy as np
 import pytest
 
-from fesexo.calibration.procedures import search_pulse_widths
+from fesexo.calibration.procedures import ArmedRig, search_pulse_widths
 from fesexo.errors import CalibrationError
 from fesexo.hardware.cubemars import MotorFault
 from fesexo.hardware.exo_can import JointState
 from fesexo.loop import Recording
 from fesexo.protocol import load_protocol
+from fesexo.workflow.calibrate import _pulse_width_range
+from fesexo.workflow.operator import Unattended
 
 PERIOD_S = 1e-3
 
@@ -70,3 +73,35 @@ def test_torque_only_at_the_comfort_limit_is_one_clear_error_not_an_empty_range(
         "only at the comfort limit 40 µs" in message
         and "rig.stimulator.current_ma.biceps" in raised.value.hint
     )
+
+
+class Typing(Unattended):
+    """An operator who types the pulse-width range: pw_min, then pw_max (µs)."""
+
+    def __init__(self, *typed_us: float) -> None:
+        super().__init__()
+        self.typed = list(typed_us)
+
+    def choose(self, question: str, options: Sequence[str], default: str) -> str:
+        return "type"
+
+    def number(self, question: str, default: float, lo: float, hi: float, unit: str) -> float:
+        return self.typed.pop(0)
+
+
+@pytest.mark.parametrize(
+    ("pw_min_us", "pw_max_us", "warned"), [(43, 44, True), (43, 45, True), (43, 46, False), (20, 60, False)]
+)
+def test_a_range_of_too_few_pulse_widths_for_the_recruitment_curve_is_said_as_a_warning(
+    pw_min_us: float, pw_max_us: float, warned: bool
+) -> None:
+    """The curve has four parameters: a ramp over fewer whole-µs pulse widths leaves its shape a guess
+    (a subject whose comfort limit lies just above the first torque the exo can feel)."""
+    operator = Typing(pw_min_us, pw_max_us)
+    got = _pulse_width_range(load_protocol(), "biceps", cast(ArmedRig, None), None, operator, "S01")
+    assert got == pytest.approx((pw_min_us * 1e-6, pw_max_us * 1e-6))
+    warnings = [text for level, text in operator.said if level == "warning"]
+    assert bool(warnings) == warned
+    if warned:
+        assert f"only {pw_max_us - pw_min_us + 1} pulse widths" in warnings[0]
+        assert "fesexo calibrate --subject S01 --step recruitment --redo" in warnings[0]
