@@ -284,7 +284,7 @@ def _pulse_width_range(
     """The muscle's [pw_min, pw_max], searched or typed; a range of too few pulse widths for the curve
     is said as a warning (the step goes on: stimulation stays within the range the subject accepted)."""
     device = STIMULATOR_MODELS[protocol.rig.stimulator.kind]
-    pw_min, pw_max = _searched_or_typed(protocol, muscle, rig, sim, operator)
+    pw_min, pw_max = _searched_or_typed(protocol, muscle, rig, sim, operator, device.pulse_width_min_s)
     levels = device.pulse_width_steps(pw_max) - device.pulse_width_steps(pw_min) + 1
     if levels < SIGMOID_PARAMETERS:
         operator.say(
@@ -300,10 +300,10 @@ def _pulse_width_range(
 
 
 def _searched_or_typed(
-    protocol: Protocol, muscle: str, rig: ArmedRig, sim: SimulatedRig | None, operator: Operator
-) -> tuple[float, float]:
+    protocol: Protocol, muscle: str, rig: ArmedRig, sim: SimulatedRig | None, operator: Operator,
+    device_min: float,
+) -> tuple[float, float]:  # fmt: skip
     s = protocol.calibration.recruitment
-    device_min = STIMULATOR_MODELS[protocol.rig.stimulator.kind].pulse_width_min_s
     ceiling = protocol.safety.pulse_width_max_s
     how = operator.choose(
         f"{muscle}: find pw_min/pw_max by guided [search] or [type] them", ("search", "type"), "search"
