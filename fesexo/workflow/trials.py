@@ -72,7 +72,7 @@ def _trial_truth(sim: SimulatedRig | None, data: TrialData) -> dict[str, np.ndar
     step is the trial's last sample (a wall-clock trial's warm-up hold comes before its first)."""
     if sim is None:
         return None
-    recorded = sim.body.stop_recording()
+    recorded = sim.stop_recording()
     times = recorded.pop("t")
     if times.size == 0 or data.t.size == 0:
         return None
@@ -105,7 +105,7 @@ def lone_trial_and_truth(
         rig.hold(0.5)
         if sim is not None:
             sim.body.start_trial(0)  # the subject's first trial of a condition, every time
-            sim.body.start_recording()
+            sim.start_recording()
         data = run_trial(protocol, sup, rig.loop, condition, model, trajectory)
         sup.release()
         truth = _trial_truth(sim, data)
@@ -248,7 +248,7 @@ def _run_schedule(
                     operator.say(f"1 kHz loop on the wall clock: {rig.loop.scheduling}")
                 if sim is not None:  # the virtual subject's recruitment drifts from trial to trial
                     sim.body.start_trial(schedule[:slot].count(cond))
-                    sim.body.start_recording()
+                    sim.start_recording()
                 header = f"trial {slot + 1}/{len(schedule)} ({cond})"
                 try:
                     with operator.trial_view(header) as view:

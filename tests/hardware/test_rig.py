@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import can
 import pytest
 
+from fesexo.calibration.procedures import ArmedRig
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import DeviceError, SafetyStop
 from fesexo.hardware import cubemars
@@ -477,3 +478,28 @@ def test_a_ctrl_c_whose_exception_was_lost_trips_the_rig_when_the_supervisor_tak
         SIGNALS_RECEIVED.clear()
     assert stop.value.exit_code == 130
     _assert_safe(bench, "signal")
+
+
+def test_the_bodys_truth_is_taken_whole_while_a_wall_clock_rig_holds_the_arm(protocol: Protocol) -> None:
+    """On the wall clock the drive's frames step the body from the holding thread while the workflow
+    takes the trial's truth: each period's time and state come together (before, a period stepped
+    in the middle of the taking left them of different lengths, and the finished trial was lost)."""
+    with SimulatedRig(protocol, "S01", clock="realtime") as sim:
+        devices = open_devices(protocol, sim, zero=sim.exact_zero)
+        sup = supervise(protocol, devices)
+        try:
+            sup.arm(protocol.stimulation.frequency_hz)
+            rig = ArmedRig(protocol, sup, paced=True)
+            switch = sys.getswitchinterval()
+            sys.setswitchinterval(1e-5)  # the threads take turns often: a race shows within a few takes
+            with rig.held():  # the arm held by a thread, as the workflow holds it while it writes
+                for _ in range(10):
+                    sim.start_recording()
+                    time.sleep(0.4)
+                    truth = sim.stop_recording()
+                    lengths = {name: len(v) for name, v in truth.items()}
+                    assert len(set(lengths.values())) == 1 and lengths["t"] > 100, lengths
+        finally:
+            sys.setswitchinterval(switch)
+            sup.release()
+            devices.close()

@@ -43,7 +43,7 @@ def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials
         for trial in range(TRIALS):
             rig.move(float(trajectory.sample(1000.0)["theta_d"][0]), 1.0)
             sim.body.start_trial(trial)
-            sim.body.start_recording()
+            sim.start_recording()
             data = run_trial(
                 p, sup, rig.loop, "mpc-fes-da", model, trajectory, seed=trial, carried_fes_gain=carried
             )
@@ -51,7 +51,7 @@ def test_the_fes_gain_estimate_follows_the_true_gain_through_60_fatiguing_trials
                 float(data.fes_gain_biceps[-1]),
                 float(data.fes_gain_triceps[-1]),
             )  # as `fesexo run` does
-            truth = sim.body.stop_recording()
+            truth = sim.stop_recording()
             at = truth["t"][-1] - (data.t[-1] - data.t)
             task = data.phase == PHASE_TASK
             for m, sign in (("biceps", 1.0), ("triceps", -1.0)):

@@ -188,6 +188,19 @@ class SimulatedRig:
         """The rig's clock: simulated time in lockstep, wall time since start in real time."""
         return self.body.time_s if self.clock_mode == "lockstep" else time.monotonic() - self._t0
 
+    def start_recording(self) -> float:
+        """The body keeps its truth after every period from now on (Body.start_recording), under the
+        rig's lock: on the wall clock the drive's frames step the body from the host's threads (a
+        holding thread too) while the workflow starts and stops the recording."""
+        with self.lock:
+            return self.body.start_recording()
+
+    def stop_recording(self) -> dict[str, np.ndarray]:
+        """The body's truth since start_recording, taken whole under the rig's lock (a period stepped
+        in the middle would leave its times and its states of different lengths)."""
+        with self.lock:
+            return self.body.stop_recording()
+
     def rest(self, duration_s: float) -> None:
         """The subject rests (fatigue recovers); in lockstep simulated time jumps ahead.
 
