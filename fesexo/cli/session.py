@@ -15,7 +15,9 @@ from fesexo.calibration.gravity import GravityModel
 from fesexo.calibration.recruitment import RecruitmentCurve
 from fesexo.calibration.torque_map import TorqueMap
 from fesexo.cli.ui import console, guarded
+from fesexo.errors import SessionError
 from fesexo.hardware.sim.subject import MuscleTruth, PassiveJointTruth
+from fesexo.session.journal import read_journal
 from fesexo.session.store import Session, session_path
 
 app = typer.Typer(help="Inspect session files.", no_args_is_help=True)
@@ -107,7 +109,20 @@ def summarize(session: Session) -> dict[str, Any]:
         passive = PassiveJointTruth(**truth["passive"]) if "passive_torque" in effects else None
         out["truth"] = _truth(truth, curves, ratio, passive)
     out["events"] = [{"time_s": t, "kind": k, "detail": d} for t, k, d in session.events()]
+    out["trial_cut_short"] = _cut_short(session)
     return out
+
+
+def _cut_short(session: Session) -> dict[str, Any] | None:
+    """The trial a dead process left in its journal beside the file, not yet in it (the next `fesexo
+    run` or `fesexo calibrate` keeps it as aborted); None if there is none."""
+    try:
+        left = read_journal(session.path)
+    except SessionError as exc:
+        return {"unreadable": exc.message, "fix": exc.hint}
+    if left is None:
+        return None
+    return {**left.header, "samples": left.samples}
 
 
 def _truth(
@@ -241,3 +256,12 @@ def show(
             )
         console.print(t)
     console.print(f"trials: {len(summary['trials'])}; events: {len(summary['events'])}")
+    cut = summary["trial_cut_short"]
+    if cut is not None and "unreadable" in cut:
+        console.print(f"[yellow]a trial journal beside the file: {cut['unreadable']} — fix: {cut['fix']}[/]")
+    elif cut is not None:
+        console.print(
+            f"[yellow]trial {cut.get('attempt')} ({cut.get('condition')}) was cut short when its "
+            f"process ended, {cut['samples']} samples in: the next fesexo run or calibrate of "
+            f"{summary['subject']} keeps it as aborted[/]"
+        )

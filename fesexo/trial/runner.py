@@ -13,6 +13,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -117,6 +118,10 @@ class TrialData:
 
 
 ARRAYS = tuple(TRIAL_DATASETS)  # every per-sample array of a trial, as the session file stores them
+ARRAY_DTYPES = {name: np.dtype(np.int8 if name in ("phase", "flags") else np.float64) for name in ARRAYS}
+# the arrays the loop records (TrialData's name -> Recording's): the trial's laws write the others
+FROM_LOOP = {"tau_exo": "tau_exo", "theta": "theta", "theta_dot": "theta_dot", "pw_biceps": "pw_biceps",
+             "pw_triceps": "pw_triceps", "late": "late_s"}  # fmt: skip
 
 
 class _Lookup:
@@ -320,13 +325,27 @@ def run_trial(
 
 def _fill(data: TrialData, rec: Recording) -> TrialData:
     n = len(data.t)
-    data.tau_exo[:] = rec.tau_exo[:n]
-    data.theta[:] = rec.theta[:n]
-    data.theta_dot[:] = rec.theta_dot[:n]
-    data.pw_biceps[:] = rec.pw_biceps[:n]
-    data.pw_triceps[:] = rec.pw_triceps[:n]
-    data.late[:] = rec.late_s[:n]
+    for name, recorded in FROM_LOOP.items():
+        getattr(data, name)[:] = getattr(rec, recorded)[:n]
     data.cost_shift[:] = _held(data.cost_shift)
+    return data
+
+
+def recorded_columns(data: TrialData, rec: Recording, start: int, stop: int) -> dict[str, np.ndarray]:
+    """Samples [start, stop) of every per-sample array (ARRAYS) of a trial still running, as far as
+    it has recorded them (the loop's from its recording): what the trial's journal keeps."""
+    return {
+        name: (getattr(rec, FROM_LOOP[name]) if name in FROM_LOOP else getattr(data, name))[start:stop]
+        for name in ARRAYS
+    }
+
+
+def trial_from_columns(condition: str, columns: dict[str, np.ndarray], status: str, detail: str) -> TrialData:
+    """A trial from its recorded columns (a journal's, recovered after its process died), as the
+    trial would have been kept (the MPC's cost shift carried forward over the samples between plans)."""
+    arrays: dict[str, Any] = {name: columns[name] for name in ARRAYS}
+    data = TrialData(condition, **arrays, status=status, detail=detail)
+    data.cost_shift = _held(data.cost_shift)
     return data
 
 

@@ -45,6 +45,7 @@ from fesexo.session.store import STEPS, RecruitmentRecord, Session, TorqueMapRec
 from fesexo.trial.registry import check_controllers
 from fesexo.workflow.operator import Operator, Progress
 from fesexo.workflow.rig import connected_rig
+from fesexo.workflow.trials import keep_interrupted_trial
 from fesexo.workflow.zeroing import check_session_zero, take_zero
 
 T = TypeVar("T")
@@ -106,6 +107,7 @@ def _calibrate(
     if path.exists():
         session = Session.open(path, subject)
         session.check_protocol(protocol)
+        keep_interrupted_trial(session, operator)  # a trial cut short is recorded before any redo is judged
         done = session.steps_done()
         operator.say(f"resuming {path}: done so far: {', '.join(done) or 'subject details'}")
     else:

@@ -10,19 +10,35 @@ import numpy as np
 
 from fesexo.calibration.procedures import ArmedRig
 from fesexo.calibration.recruitment import stimulation_ceilings
-from fesexo.errors import ConfigError, OperatorStop
+from fesexo.errors import ConfigError, OperatorStop, SessionError
 from fesexo.hardware.connect import Wiring
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.trace import trace_path
+from fesexo.loop import Recording
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor
+from fesexo.session.journal import (
+    JournalColumn,
+    TrialJournal,
+    discard_journal,
+    read_journal,
+    set_aside_hint,
+)
 from fesexo.session.store import Event, Session, TrialInfo, recording
 from fesexo.trial.model import load_subject_model
 from fesexo.trial.registry import check_controllers
-from fesexo.trial.runner import ARRAYS, SubjectModel, TrialData, run_trial
+from fesexo.trial.runner import (
+    ARRAY_DTYPES,
+    ARRAYS,
+    SubjectModel,
+    TrialData,
+    recorded_columns,
+    run_trial,
+    trial_from_columns,
+)
 from fesexo.trial.schedule import make_schedule, schedule_seed, trial_seed
 from fesexo.trial.trajectory import load_trajectory
-from fesexo.workflow.operator import Operator, Unattended
+from fesexo.workflow.operator import Operator, SampleView, Unattended
 from fesexo.workflow.rig import connected_rig
 from fesexo.workflow.zeroing import check_session_zero
 
@@ -78,6 +94,70 @@ def _trial_truth(sim: SimulatedRig | None, data: TrialData) -> dict[str, np.ndar
         return None
     at = times[-1] - (data.t[-1] - data.t)
     return {name: np.interp(at, times, values) for name, values in recorded.items()}
+
+
+# The journal keeps a trial's samples this far behind the loop: a controller notes a plan at the
+# sample that asked for it once the plan is in, within the MPC's sample period (10 ms) on the wall clock
+JOURNAL_LAG_SAMPLES = 100
+JOURNAL_COLUMNS = [JournalColumn(name, ARRAY_DTYPES[name].str) for name in ARRAYS]
+INTERRUPTED = "the process running it ended during the trial (killed, crashed or the power lost)"
+
+
+class _Journaled:
+    """The trial's sample view, which also tells the trial's journal how far the trial is recorded
+    (the loop's thread only notes that; the journal's thread writes)."""
+
+    def __init__(self) -> None:
+        self.view: SampleView | None = None  # the operator's, once the trial's view is open
+        self._data: TrialData | None = None
+        self._rec: Recording | None = None
+        self._k = 0
+
+    def __call__(self, k: int, data: TrialData, rec: Recording) -> None:
+        self._data, self._rec = data, rec
+        self._k = k  # last: the journal reads k, then the arrays it counts
+        if self.view is not None:
+            self.view(k, data, rec)
+
+    def progress(self) -> int:
+        return max(0, self._k - JOURNAL_LAG_SAMPLES) if self._data is not None else 0
+
+    def rows(self, start: int, stop: int) -> dict[str, np.ndarray]:
+        assert self._data is not None and self._rec is not None
+        return recorded_columns(self._data, self._rec, start, stop)
+
+
+def keep_interrupted_trial(session: Session, operator: Operator) -> None:
+    """A trial whose process died during it (the journal it left beside the session file) into the
+    session as aborted, with the samples its journal kept, then the journal removed: the subject
+    was stimulated and moved in it, and the session says so. Refuses an unreadable journal (the
+    error says how to set it aside)."""
+    recovered = read_journal(session.path)
+    if recovered is None:
+        return
+    trial = recovered.header
+    try:
+        attempt, slot, condition = int(trial["attempt"]), int(trial["slot"]), str(trial["condition"])
+        period_s, began = float(trial["period_s"]), str(trial["began"])
+        missing = set(ARRAYS) - set(recovered.columns)
+        if missing:
+            raise KeyError(", ".join(sorted(missing)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SessionError(
+            f"the trial journal beside {session.path.name} lacks what a trial needs ({exc})",
+            hint=set_aside_hint(session.path),
+        ) from exc
+    if f"{attempt:02d}" not in {t.number for t in session.trials()}:  # else its process kept it, then died
+        seconds = recovered.samples * period_s
+        detail = f"{INTERRUPTED}; {seconds:.1f} s of samples kept from its journal"
+        data = trial_from_columns(condition, recovered.columns, "aborted", detail)
+        write_trial(session, attempt, slot, data, [], None, str(trial.get("wire_trace", "")))
+        operator.say(
+            f"trial {slot + 1} ({condition}, begun {began}) was cut short when its process "
+            f"ended: kept as aborted with its first {seconds:.1f} s",
+            "warning",
+        )
+    discard_journal(session.path)
 
 
 def lone_trial(session: Session, protocol: Protocol, condition: str, realtime: bool = False) -> TrialData:
@@ -187,6 +267,7 @@ def _run_schedule(
     wire_trace: str | None,
 ) -> ScheduleResult:
     subject = session.subject_id
+    keep_interrupted_trial(session, operator)  # before the attempts are counted: it is one of them
     schedule, status = session.schedule(), session.slot_status()
     attempts = len(session.trials())
     sched = protocol.schedule
@@ -250,13 +331,25 @@ def _run_schedule(
                     sim.body.start_trial(schedule[:slot].count(cond))
                     sim.start_recording()
                 header = f"trial {slot + 1}/{len(schedule)} ({cond})"
+                journaled = _Journaled()
+                journal = TrialJournal(
+                    session.path,
+                    {"attempt": attempts, "slot": slot, "condition": cond, "period_s": rig.period_s,
+                     "began": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "wire_trace": traced},
+                    JOURNAL_COLUMNS,
+                    journaled.rows,
+                    journaled.progress,
+                )  # fmt: skip
                 try:
+                    with rig.held():  # the journal's header is written to disk; the arm stays held meanwhile
+                        journal.begin()
                     with operator.trial_view(header) as view:
+                        journaled.view = view
                         seed = trial_seed(subject, slot, protocol.rig.cohort_seed)
-                        data = run_trial(
-                            protocol, sup, rig.loop, cond, model, trajectory, view, seed, carried.get(cond)
-                        )
+                        data = run_trial(protocol, sup, rig.loop, cond, model, trajectory, journaled, seed,
+                                         carried.get(cond))  # fmt: skip
                 except BaseException as exc:
+                    _journal_ended(journal, operator)
                     partial = getattr(exc, "trial", None)
                     if partial is not None:
                         truth = _trial_truth(sim, partial)
@@ -264,10 +357,14 @@ def _run_schedule(
                         operator.say(
                             f"{header} aborted after {len(partial.t) / 1000:.1f} s; kept as aborted", "error"
                         )
+                    if journal.begun:  # the session holds what the trial recorded, if it recorded any
+                        journal.discard()
                     raise
+                _journal_ended(journal, operator)
                 with rig.held():  # the durable write takes its time; the arm stays held meanwhile
                     truth = _trial_truth(sim, data)
                     write_trial(session, attempts, slot, data, pending_events(), truth, traced)
+                    journal.discard()
                 status[slot] = "complete"
                 result.trials.append(data)
                 _carry(carried, cond, data.fes_gain_biceps, data.fes_gain_triceps)
@@ -292,6 +389,18 @@ def _run_schedule(
     result.complete = sum(1 for s in status.values() if s == "complete")
     operator.say(f"{result.complete}/{len(schedule)} trials complete", "good")
     return result
+
+
+def _journal_ended(journal: TrialJournal, operator: Operator) -> None:
+    """The trial's journal stopped; an append that failed is said (the trial itself is kept)."""
+    error = journal.end()
+    if error is not None:
+        operator.say(
+            f"the trial journal {journal.samples_path.name} could not be written ({error}): the trial "
+            "is kept, but had the process died in it, nothing of it would be — free disk space or fix "
+            "the sessions folder's permissions",
+            "warning",
+        )
 
 
 def _rest_break(protocol: Protocol, rig: ArmedRig, sim: SimulatedRig | None, operator: Operator) -> None:

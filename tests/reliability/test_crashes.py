@@ -4,8 +4,9 @@ Each round snapshots what the session file holds (a digest per finished calibrat
 trial), starts the command, kills it a random delay after it has begun its work (its first line
 printed; SIGKILL mostly, SIGINT and SIGTERM too), then checks that the file opens with plain h5py,
 that everything finished before is still there and unchanged, and that only a trial in progress can
-be missing or marked aborted. The next command resumes; at the end calibration and the trials asked
-for complete.
+be missing or marked aborted. A trial a SIGKILL cut short leaves its journal, which the next command
+keeps in the session as aborted before it resumes; at the end calibration and the trials asked for
+complete, and every trial a kill cut short is in the session.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import h5py
 import numpy as np
 import pytest
 
+from fesexo.session.journal import journal_paths, read_journal
+from fesexo.workflow.trials import INTERRUPTED
 from tests.conftest import SUBJECTS
 
 pytestmark = pytest.mark.slow
@@ -72,7 +75,10 @@ def _snapshot(path: Path) -> dict[str, tuple[str, str]]:
                     point = np.array([angle, *(g[m][k][i] for m in muscles for k in ("theta", "max_torque"))])
                     out[f"torque-map visit {i + 1}"] = ("finished", point.tobytes().hex())
         for name, trial in f.get("trials", {}).items():
-            out[f"trials/{name}"] = (str(trial.attrs["status"]), _digest(trial))
+            status = str(trial.attrs["status"])
+            if status == "aborted" and str(trial.attrs["detail"]).startswith(INTERRUPTED):
+                status = "recovered"  # cut short by a kill, kept from its journal by the next command
+            out[f"trials/{name}"] = (status, _digest(trial))
         return out
 
 
@@ -104,6 +110,7 @@ def _round(
     """One kill, ``delay_s`` after the command began its work (a kill timed from the process's start
     would mostly land in its imports, which take longer than a trial)."""
     before = _snapshot(path)
+    journal_before = journal_paths(path)[0].exists()
     proc, begun = _start(args)
     if not begun.wait(timeout=120):
         proc.kill()
@@ -119,6 +126,8 @@ def _round(
     assert len(aborted) <= 1, f"more than the trial in progress was marked aborted: {aborted}"
     if sig == signal.SIGKILL:
         assert not aborted  # a killed process writes nothing more
+    recovered = [n for n, (status, _) in new.items() if status == "recovered"]
+    assert len(recovered) <= journal_before, f"recovered {recovered} without a journal left before"
     return code, new
 
 
@@ -152,6 +161,12 @@ def _kill_calibration(sessions: Path, rng: np.random.Generator) -> None:
     assert all(g in _snapshot(path) for g in STEP_GROUPS)
 
 
+def _journal_attempt(path: Path) -> str | None:
+    """The attempt number of the trial whose journal lies beside the session file, if one does."""
+    left = read_journal(path)
+    return None if left is None else f"{int(left.header['attempt']):02d}"
+
+
 def _kill_trials(sessions: Path, source: Path, subject: str, rng: np.random.Generator) -> None:
     """A calibrated subject's trials killed 18 times during trials and their writing, then resumed."""
     shutil.copy(source, sessions / f"{subject}.h5")
@@ -159,9 +174,16 @@ def _kill_trials(sessions: Path, source: Path, subject: str, rng: np.random.Gene
     run_args = ["run", "--subject", subject, "--sessions", str(sessions), "--yes"]
     signals = _interleaved(12, 3)
     finished = 0
+    cut_short: set[str] = set()  # the attempts a SIGKILL left a journal of
     for sig in signals:
+        pending = _journal_attempt(path)  # a trial an earlier kill cut short, not kept yet
         code, new = _round(run_args, path, float(rng.uniform(0.2, 3.0)), sig)
         finished += sum(status == "complete" for status, _ in new.values())
+        left = _journal_attempt(path)
+        if left is not None:
+            # a gentle stop ends its trial in the session file: only SIGKILL leaves a journal of its own
+            assert sig == signal.SIGKILL or left == pending, f"{sig.name} left trial {left}'s journal"
+            cut_short.add(left)
         if sig == signal.SIGINT and code is not None and code != 0:
             assert code == 130  # also while loading, before the rig is armed
         if sig == signal.SIGTERM and code is not None and code != 0:
@@ -174,6 +196,14 @@ def _kill_trials(sessions: Path, source: Path, subject: str, rng: np.random.Gene
         check=False,
     )
     assert done.returncode == 0, done.stderr[-2000:]
+    assert not any(p.exists() for p in journal_paths(path))  # every journal kept and removed
+    final = _snapshot(path)
+    recovered = {n.split("/")[1] for n, (status, _) in final.items() if status == "recovered"}
+    # every trial a kill cut short is in the session: kept from its journal, or written just before
+    kept = {n.split("/")[1] for n in final if n.startswith("trials/")}
+    assert cut_short <= kept, (cut_short, sorted(final))
+    assert recovered <= cut_short, (recovered, cut_short)
+    assert recovered, f"no SIGKILL of {signals.count(signal.SIGKILL)} cut a trial short: {sorted(final)}"
     with h5py.File(path, "r") as f:
         trials = list(f["trials"].values())
         complete = [t for t in trials if t.attrs["status"] == "complete"]
