@@ -119,6 +119,10 @@ class TrialJournal:
             _fsync_folder(self.header_path.parent)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
+            if self._file is not None and not self.begun:  # samples without a header: no trial
+                self._file.close()
+                self._file = None
+                self.samples_path.unlink(missing_ok=True)
             raise SessionError(
                 f"cannot begin the trial journal {self.header_path.name}: {exc}",
                 hint="free disk space or fix the sessions folder's permissions",
@@ -167,9 +171,15 @@ class TrialJournal:
 def discard_journal(session_path: Path) -> None:
     """Remove the journal beside a session file (the session holds its trial now)."""
     header, samples = journal_paths(session_path)
-    header.unlink(missing_ok=True)  # the header first: without it the samples are not taken as a trial
-    samples.unlink(missing_ok=True)
-    _fsync_folder(header.parent)
+    try:
+        header.unlink(missing_ok=True)  # the header first: without it the samples are no trial
+        samples.unlink(missing_ok=True)
+        _fsync_folder(header.parent)
+    except OSError as exc:
+        raise SessionError(
+            f"cannot remove the trial journal {header.name} (its trial is in the session file): {exc}",
+            hint=f"fix the permissions of {header.parent}, or remove {header.name} and {samples.name}",
+        ) from exc
 
 
 def set_aside_hint(session_path: Path) -> str:
