@@ -114,8 +114,8 @@ def summarize(session: Session) -> dict[str, Any]:
 
 
 def _cut_short(session: Session) -> dict[str, Any] | None:
-    """The trial a dead process left in its journal beside the file, not yet in it (the next `fesexo
-    run` or `fesexo calibrate` keeps it as aborted); None if there is none."""
+    """The trial a journal beside the file holds that never reached it (the next `fesexo run` or
+    `fesexo calibrate` keeps it as aborted); None if there is none."""
     try:
         left = read_journal(session.path)
     except SessionError as exc:
@@ -261,7 +261,7 @@ def show(
         console.print(f"[yellow]a trial journal beside the file: {cut['unreadable']} — fix: {cut['fix']}[/]")
     elif cut is not None:
         console.print(
-            f"[yellow]trial {cut.get('attempt')} ({cut.get('condition')}) was cut short when its "
-            f"process ended, {cut['samples']} samples in: the next fesexo run or calibrate of "
+            f"[yellow]trial {cut.get('attempt')} ({cut.get('condition')}) never reached the session "
+            f"file ({cut['samples']} samples in its journal): the next fesexo run or calibrate of "
             f"{summary['subject']} keeps it as aborted[/]"
         )

@@ -1,7 +1,7 @@
 """The journal of the trial in progress: its samples on disk within a fraction of a second, so a
-process that dies during a trial (SIGKILL, a crash, the power lost) still leaves a marked record of
-it. The session file is only ever replaced whole (its atomic update), once a trial ends; the journal
-is what lies between two such updates.
+trial that never reaches the session file (its process killed or crashed, the power lost, the
+file's write failed) still leaves a marked record. The session file is only ever replaced whole
+(its atomic update), once a trial ends; the journal is what lies between two such updates.
 
 Two files beside the session file, named after it:
 
@@ -129,8 +129,8 @@ class TrialJournal:
             ) from exc
         self._thread.start()
 
-    def _append(self) -> None:
-        done = self._progress()
+    def _append(self, through: int | None = None) -> None:
+        done = self._progress() if through is None else through
         if done <= self.written:
             return
         rows = self._rows(self.written, done)
@@ -149,13 +149,19 @@ class TrialJournal:
         except Exception as exc:  # kept for end(), which hands it to the workflow to say
             self.error = exc
 
-    def end(self) -> BaseException | None:
-        """Stop the thread and close the samples file; the journal stays on disk until ``discard``
-        (the session file holds the trial by then). Returns what made an append fail, if one did: the
-        trial itself goes on and is kept (the journal only stands in for it if the process dies)."""
+    def end(self, through: int | None = None) -> BaseException | None:
+        """Stop the thread (after appending the rows up to ``through``, a trial that has run to its
+        end) and close the samples file; the journal stays on disk until ``discard`` (the session
+        file holds the trial by then). Returns what made an append fail, if one did: the trial itself
+        goes on and is kept (the journal only stands in for it if it never reaches the session file)."""
         self._stop.set()
         if self._thread.ident is not None:
             self._thread.join()
+        if through is not None and self.error is None and self._file is not None:
+            try:
+                self._append(through)
+            except Exception as exc:  # handed to the workflow to say, as the thread's are
+                self.error = exc
         if self._file is not None:
             try:
                 self._file.close()

@@ -100,7 +100,10 @@ def _trial_truth(sim: SimulatedRig | None, data: TrialData) -> dict[str, np.ndar
 # sample that asked for it once the plan is in, within the MPC's sample period (10 ms) on the wall clock
 JOURNAL_LAG_SAMPLES = 100
 JOURNAL_COLUMNS = [JournalColumn(name, ARRAY_DTYPES[name].str) for name in ARRAYS]
-INTERRUPTED = "the process running it ended during the trial (killed, crashed or the power lost)"
+INTERRUPTED = (
+    "the trial never reached the session file (its process was killed or crashed, the power was lost, or "
+    "the file's write failed)"
+)
 
 
 class _Journaled:
@@ -153,8 +156,8 @@ def keep_interrupted_trial(session: Session, operator: Operator) -> None:
         data = trial_from_columns(condition, recovered.columns, "aborted", detail)
         write_trial(session, attempt, slot, data, [], None, str(trial.get("wire_trace", "")))
         operator.say(
-            f"trial {slot + 1} ({condition}, begun {began}) was cut short when its process "
-            f"ended: kept as aborted with its first {seconds:.1f} s",
+            f"trial {slot + 1} ({condition}, begun {began}) never reached the session file: kept as "
+            f"aborted with the {seconds:.1f} s of samples its journal holds",
             "warning",
         )
     discard_journal(session.path)
@@ -360,7 +363,7 @@ def _run_schedule(
                     if journal.begun:  # the session holds what the trial recorded, if it recorded any
                         journal.discard()
                     raise
-                _journal_ended(journal, operator)
+                _journal_ended(journal, operator, through=len(data.t))  # all of it, should the write fail
                 with rig.held():  # the durable write takes its time; the arm stays held meanwhile
                     truth = _trial_truth(sim, data)
                     write_trial(session, attempts, slot, data, pending_events(), truth, traced)
@@ -391,9 +394,10 @@ def _run_schedule(
     return result
 
 
-def _journal_ended(journal: TrialJournal, operator: Operator) -> None:
-    """The trial's journal stopped; an append that failed is said (the trial itself is kept)."""
-    error = journal.end()
+def _journal_ended(journal: TrialJournal, operator: Operator, through: int | None = None) -> None:
+    """The trial's journal stopped (with its samples up to ``through``, a trial run to its end); an
+    append that failed is said (the trial itself is kept)."""
+    error = journal.end(through)
     if error is not None:
         operator.say(
             f"the trial journal {journal.samples_path.name} could not be written ({error}): the trial "

@@ -1,4 +1,5 @@
-"""The disk fills up while a trial is being written: nothing finished is lost, the rig is made safe."""
+"""The disk fills up while a trial is being written: nothing finished is lost, the rig is made safe,
+and the trial whose write failed is kept from its journal by the next run."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typer.testing import CliRunner
 from fesexo.cli import app
 from fesexo.safety import Supervisor
 from fesexo.session import store
+from fesexo.workflow.trials import INTERRUPTED
 from tests.conftest import SUBJECTS
 
 pytestmark = pytest.mark.slow
@@ -61,5 +63,11 @@ def test_a_full_disk_while_writing_a_trial_loses_nothing_and_the_session_goes_on
         app, ["run", "--subject", subject, "--sessions", str(tmp_path), "--yes", "--trials", "1"]
     )
     assert again.exit_code == 0, again.output
+    assert "never reached the session file" in again.output
     with h5py.File(path, "r") as f:
-        assert [g.attrs["status"] for g in f["trials"].values()] == ["complete", "complete"]
+        # the trial whose write failed is kept from its journal, whole, as aborted; its slot is run again
+        assert [g.attrs["status"] for g in f["trials"].values()] == ["complete", "aborted", "complete"]
+        kept, rerun = f["trials/02"], f["trials/03"]
+        assert str(kept.attrs["detail"]).startswith(INTERRUPTED)
+        assert kept["theta"].shape == rerun["theta"].shape  # every sample of the finished trial
+        assert int(kept.attrs["schedule_index"]) == int(rerun.attrs["schedule_index"])

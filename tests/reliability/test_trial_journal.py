@@ -71,7 +71,7 @@ def test_a_trial_cut_short_by_sigkill_is_kept_as_aborted_with_its_samples_by_the
     assert (pending["attempt"], pending["slot"], pending["samples"]) == (1, 0, left.samples)
     rerun = fesexo_cli("run", "--subject", subject, "--sessions", str(sessions), "--trials", "1")
     assert rerun.returncode == 0, rerun.stderr
-    assert "was cut short when its process ended: kept as aborted" in rerun.stdout
+    assert "never reached the session file: kept as aborted" in rerun.stdout
     assert not any(p.exists() for p in journal_paths(sessions / f"{subject}.h5"))
     with h5py.File(sessions / f"{subject}.h5", "r") as f:  # plain h5py, as any reader
         cut, full = f["trials/01"], f["trials/02"]
