@@ -18,6 +18,7 @@ from fesexo.session.journal import (
     discard_journal,
     journal_paths,
     read_journal,
+    remove_unfinished_headers,
 )
 
 COLUMNS = [JournalColumn("t", "<f8"), JournalColumn("theta", "<f8"), JournalColumn("flags", "|i1")]
@@ -121,10 +122,14 @@ def test_a_garbage_journal_header_is_one_error_that_says_how_to_set_it_aside(
 
 def test_samples_without_a_header_are_no_trial_and_are_removed(tmp_path: Path) -> None:
     """A process killed as it began a trial (before its header) or as it discarded one (after)."""
-    samples = journal_paths(tmp_path / "S01.h5")[1]
+    header, samples = journal_paths(tmp_path / "S01.h5")
     samples.write_bytes(b"\0" * 48)
+    unfinished = header.with_name(header.name + ".4242.tmp")  # its header's copy, never renamed
+    unfinished.write_text("{")
     assert read_journal(tmp_path / "S01.h5") is None
     assert not samples.exists()
+    remove_unfinished_headers(tmp_path / "S01.h5")
+    assert not unfinished.exists() and not list(tmp_path.iterdir())
 
 
 def test_a_journal_is_not_begun_over_another_trials(tmp_path: Path) -> None:

@@ -188,6 +188,14 @@ def discard_journal(session_path: Path) -> None:
         ) from exc
 
 
+def remove_unfinished_headers(session_path: Path) -> None:
+    """Remove the header copies a process killed while it began a trial left (never renamed into
+    place, so no trial). Only the session's recorder may: a live one may be writing its own."""
+    header, _ = journal_paths(session_path)
+    for copy in header.parent.glob(f"{header.name}.*.tmp"):
+        copy.unlink(missing_ok=True)
+
+
 def set_aside_hint(session_path: Path) -> str:
     """How to go on past a journal that cannot be read (keeping it for whoever looks into it)."""
     header, samples = journal_paths(session_path)

@@ -22,6 +22,7 @@ from fesexo.session.journal import (
     TrialJournal,
     discard_journal,
     read_journal,
+    remove_unfinished_headers,
     set_aside_hint,
 )
 from fesexo.session.store import Event, Session, TrialInfo, recording
@@ -135,6 +136,7 @@ def keep_interrupted_trial(session: Session, operator: Operator) -> None:
     session as aborted, with the samples its journal kept, then the journal removed: the subject
     was stimulated and moved in it, and the session says so. Refuses an unreadable journal (the
     error says how to set it aside)."""
+    remove_unfinished_headers(session.path)  # (we hold the session's lock: their writers are gone)
     recovered = read_journal(session.path)
     if recovered is None:
         return
