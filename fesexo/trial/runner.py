@@ -341,8 +341,8 @@ def recorded_columns(data: TrialData, rec: Recording, start: int, stop: int) -> 
 
 
 def trial_from_columns(condition: str, columns: dict[str, np.ndarray], status: str, detail: str) -> TrialData:
-    """A trial from its recorded columns (a journal's, recovered after its process died), as the
-    trial would have been kept (the MPC's cost shift carried forward over the samples between plans)."""
+    """A trial from its recorded columns (a journal's, of a trial that never reached the session
+    file), as the trial would have been kept (the MPC's cost shift carried forward between plans)."""
     arrays: dict[str, Any] = {name: columns[name] for name in ARRAYS}
     data = TrialData(condition, **arrays, status=status, detail=detail)
     data.cost_shift = _held(data.cost_shift)
