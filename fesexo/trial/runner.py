@@ -210,7 +210,8 @@ def run_trial(
     data = TrialData(condition, t=ref["t"], phase=ref["phase"], theta=zeros(), theta_d=ref["theta_d"],
                      theta_dot=zeros(), tau_exo=zeros(), tau_fes_cmd=zeros(), tau_fes_est=zeros(),
                      pw_biceps=zeros(), pw_triceps=zeros(), solve_time=zeros(),
-                     flags=np.zeros(n, dtype=np.int8), late=zeros(), solve_time_host=zeros())  # fmt: skip
+                     flags=np.zeros(n, dtype=ARRAY_DTYPES["flags"]), late=zeros(),
+                     solve_time_host=zeros())  # fmt: skip
     s = protocol.safety
     lookup = _Lookup(model.maps, s.joint_min_rad, s.joint_max_rad)
     fes = declared.fes
