@@ -153,7 +153,10 @@ class TrialJournal:
         """Stop the thread (after appending the rows up to ``through``, a trial that has run to its
         end) and close the samples file; the journal stays on disk until ``discard`` (the session
         file holds the trial by then). Returns what made an append fail, if one did: the trial itself
-        goes on and is kept (the journal only stands in for it if it never reaches the session file)."""
+        goes on and is kept (the journal only stands in for it if it never reaches the session file).
+        A journal ended once ends again at once, returning None (its failure was handed on already)."""
+        if self._stop.is_set():
+            return None
         self._stop.set()
         if self._thread.ident is not None:
             self._thread.join()

@@ -132,10 +132,10 @@ class _Journaled:
 
 
 def keep_interrupted_trial(session: Session, operator: Operator) -> None:
-    """A trial whose process died during it (the journal it left beside the session file) into the
-    session as aborted, with the samples its journal kept, then the journal removed: the subject
-    was stimulated and moved in it, and the session says so. Refuses an unreadable journal (the
-    error says how to set it aside)."""
+    """A trial that never reached the session file (the journal it left beside it: its process was
+    killed, or its write failed) into the session as aborted, with the samples its journal kept,
+    then the journal removed: the subject was stimulated and moved in it, and the session says so.
+    Refuses an unreadable journal (the error says how to set it aside)."""
     remove_unfinished_headers(session.path)  # (we hold the session's lock: their writers are gone)
     recovered = read_journal(session.path)
     if recovered is None:
@@ -353,6 +353,8 @@ def _run_schedule(
                         seed = trial_seed(subject, slot, protocol.rig.cohort_seed)
                         data = run_trial(protocol, sup, rig.loop, cond, model, trajectory, journaled, seed,
                                          carried.get(cond))  # fmt: skip
+                        # all of it in the journal before anything else can fail (the view's end, the write)
+                        _journal_ended(journal, operator, through=len(data.t))
                 except BaseException as exc:
                     _journal_ended(journal, operator)
                     partial = getattr(exc, "trial", None)
@@ -362,10 +364,9 @@ def _run_schedule(
                         operator.say(
                             f"{header} aborted after {len(partial.t) / 1000:.1f} s; kept as aborted", "error"
                         )
-                    if journal.begun:  # the session holds what the trial recorded, if it recorded any
-                        journal.discard()
+                    if journal.begun and (partial is not None or journal.written == 0):
+                        journal.discard()  # the session holds what the trial recorded, or it recorded none
                     raise
-                _journal_ended(journal, operator, through=len(data.t))  # all of it, should the write fail
                 with rig.held():  # the durable write takes its time; the arm stays held meanwhile
                     truth = _trial_truth(sim, data)
                     write_trial(session, attempts, slot, data, pending_events(), truth, traced)

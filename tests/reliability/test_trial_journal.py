@@ -9,6 +9,8 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -16,9 +18,12 @@ import h5py
 import numpy as np
 import pytest
 
+from fesexo.protocol import Protocol
 from fesexo.session.journal import RecoveredTrial, journal_paths, read_journal
+from fesexo.session.store import Session
 from fesexo.trial.runner import ARRAYS
-from fesexo.workflow.trials import INTERRUPTED
+from fesexo.workflow.operator import SampleView, Unattended
+from fesexo.workflow.trials import INTERRUPTED, run_schedule
 from tests.conftest import SUBJECTS, fesexo_cli
 
 pytestmark = pytest.mark.slow
@@ -106,3 +111,29 @@ def test_a_trial_cut_short_forbids_redoing_the_calibration_it_ran_on(
     assert "1 trial attempt recorded" in redo.stderr
     with h5py.File(sessions / f"{subject}.h5", "r") as f:
         assert str(f["trials/01"].attrs["detail"]).startswith(INTERRUPTED)
+
+
+class _ViewThatFails(Unattended):
+    """A lab's own operator whose trial view breaks as the trial ends (a GUI gone, say)."""
+
+    @contextmanager
+    def trial_view(self, header: str) -> Iterator[SampleView | None]:
+        yield None
+        raise RuntimeError("the view's window was closed")
+
+
+def test_a_finished_trial_an_operators_view_broke_before_its_write_is_kept_by_the_next_run(
+    calibrated: dict[str, tuple[dict[str, Any], Path]], protocol: Protocol, tmp_path: Path
+) -> None:
+    sessions, subject = _session(calibrated, tmp_path, 3)
+    session = Session.open(sessions / f"{subject}.h5", subject)
+    with pytest.raises(RuntimeError, match="window was closed"):
+        run_schedule(session, protocol, _ViewThatFails(), trials=1)
+    assert not session.trials() and read_journal(session.path) is not None
+    operator = Unattended()
+    run_schedule(session, protocol, operator, trials=1)
+    kept, full = session.trials()
+    assert kept.status == "aborted" and kept.detail.startswith(INTERRUPTED) and full.status == "complete"
+    assert any("never reached the session file" in text for _, text in operator.said)
+    arrays = session.trial_arrays(("theta",))
+    assert len(arrays["01"]["theta"]) == len(arrays["02"]["theta"])  # every sample of the finished trial
