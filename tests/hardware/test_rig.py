@@ -490,16 +490,15 @@ def test_the_bodys_truth_is_taken_whole_while_a_wall_clock_rig_holds_the_arm(pro
         try:
             sup.arm(protocol.stimulation.frequency_hz)
             rig = ArmedRig(protocol, sup, paced=True)
-            switch = sys.getswitchinterval()
-            sys.setswitchinterval(1e-5)  # the threads take turns often: a race shows within a few takes
-            with rig.held():  # the arm held by a thread, as the workflow holds it while it writes
-                for _ in range(10):
+            # the arm held by a thread, as the workflow holds it while it writes: its paced loop hands
+            # the GIL over every 0.2 ms, within the taking of a second's truth
+            with rig.held():
+                for _ in range(8):
                     sim.start_recording()
-                    time.sleep(0.4)
+                    time.sleep(1.0)
                     truth = sim.stop_recording()
                     lengths = {name: len(v) for name, v in truth.items()}
-                    assert len(set(lengths.values())) == 1 and lengths["t"] > 100, lengths
+                    assert len(set(lengths.values())) == 1 and lengths["t"] > 500, lengths
         finally:
-            sys.setswitchinterval(switch)
             sup.release()
             devices.close()
