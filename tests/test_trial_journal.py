@@ -127,8 +127,9 @@ def test_samples_without_a_header_are_no_trial_and_are_removed(tmp_path: Path) -
     unfinished = header.with_name(header.name + ".4242.tmp")  # its header's copy, never renamed
     unfinished.write_text("{")
     assert read_journal(tmp_path / "S01.h5") is None
+    assert samples.exists()  # a reader leaves them: a live recorder may be beginning its trial
+    remove_unfinished_headers(tmp_path / "S01.h5")  # the recorder's own cleanup
     assert not samples.exists()
-    remove_unfinished_headers(tmp_path / "S01.h5")
     assert not unfinished.exists() and not list(tmp_path.iterdir())
 
 

@@ -192,11 +192,14 @@ def discard_journal(session_path: Path) -> None:
 
 
 def remove_unfinished_headers(session_path: Path) -> None:
-    """Remove the header copies a process killed while it began a trial left (never renamed into
-    place, so no trial). Only the session's recorder may: a live one may be writing its own."""
-    header, _ = journal_paths(session_path)
+    """Remove what a process killed while it began or discarded a trial left: header copies never
+    renamed into place, and samples without a header (no trial either way). Only the session's
+    recorder may: a live one may be beginning its own (its samples file opens before its header)."""
+    header, samples = journal_paths(session_path)
     for copy in header.parent.glob(f"{header.name}.*.tmp"):
         copy.unlink(missing_ok=True)
+    if not header.exists():
+        samples.unlink(missing_ok=True)
 
 
 def set_aside_hint(session_path: Path) -> str:
@@ -207,11 +210,10 @@ def set_aside_hint(session_path: Path) -> str:
 
 def read_journal(session_path: Path) -> RecoveredTrial | None:
     """The trial a journal beside the session file holds (None: there is none). Its whole rows are
-    kept, a torn last row is not; samples without a header are no trial (a process killed as it
-    began one, or as it discarded one) and are removed."""
+    kept, a torn last row is not; samples without a header are no trial. It only reads: readers
+    (`fesexo session show`) call it beside a live recorder."""
     header_path, samples_path = journal_paths(session_path)
     if not header_path.exists():
-        samples_path.unlink(missing_ok=True)
         return None
     fix = set_aside_hint(session_path)
     try:
