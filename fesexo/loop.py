@@ -101,6 +101,21 @@ def _no_collection() -> Iterator[None]:
             gc.enable()
 
 
+@contextmanager
+def one_maths_thread() -> Iterator[None]:
+    """The process's BLAS and OpenMP pools held to one thread while a rig is connected (threadpoolctl).
+
+    OpenBLAS hands a call to its pool's worker thread, which then spins waiting for the next one;
+    calibration's fits and filters call it often enough that the worker spun a core at 100 % through
+    the torque map: 4 s of CPU in a 12 s virtual calibration, taken from the other subject's process
+    in a study (two subjects side by side each ran 14 % slower) and from the MPC's worker process
+    and the loop on the wall clock. A rig's maths is small matrices, faster on one thread anyway."""
+    from threadpoolctl import threadpool_limits  # here: the command line starts without it
+
+    with threadpool_limits(limits=1):
+        yield
+
+
 _FROZEN: list[bool] = []  # whether freeze_interpreter has run in this process
 
 

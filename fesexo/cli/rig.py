@@ -27,7 +27,7 @@ from fesexo.hardware.connect import Wiring
 from fesexo.hardware.exo_can import bus_config
 from fesexo.hardware.sim.motor_node import LateReply, SimulatedMotorNode
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.loop import REALTIME_PRIORITY, freeze_interpreter, realtime_scheduling
+from fesexo.loop import REALTIME_PRIORITY, freeze_interpreter, one_maths_thread, realtime_scheduling
 from fesexo.protocol import load_protocol
 from fesexo.signals import SIGNALS_RECEIVED, lost_signal
 from fesexo.workflow.rig import connected_rig
@@ -180,6 +180,7 @@ def serve(
     # scheduling: under SCHED_FIFO where allowed, below a host loop's priority, as a device's firmware
     with (
         realtime_scheduling(SERVED_RIG_PRIORITY) as scheduling,
+        one_maths_thread(),  # no BLAS thread spinning beside the host's loop
         SimulatedRig(
             protocol,
             subject,

@@ -28,6 +28,7 @@ import numpy as np
 
 from fesexo.control.mpc import MPCResult
 from fesexo.errors import DeviceError
+from fesexo.loop import one_maths_thread
 from fesexo.protocol import MPCLatency
 
 
@@ -101,17 +102,19 @@ class InlineSolver:
 
 def _serve(conn: Connection, factory: PlannerFactory) -> None:
     """Worker process: build the MPC once, then answer each request (one float64 buffer: pickling a
-    tuple of arrays costs the loop ~10× more) with its result."""
-    mpc = factory()
-    conn.send_bytes(b"ready")
-    while True:
-        buffer = conn.recv_bytes()
-        if not buffer:  # the loop is done
-            return
-        r = mpc.solve_packed(np.frombuffer(buffer, dtype=float))
-        alpha = r.alpha if r.alpha is not None else (math.nan, math.nan)
-        reply = [r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success, r.cost_shift, *alpha]
-        conn.send_bytes(np.array(reply, dtype=float).tobytes())
+    tuple of arrays costs the loop ~10× more) with its result; on one maths thread, beside the loop's
+    process."""
+    with one_maths_thread():
+        mpc = factory()
+        conn.send_bytes(b"ready")
+        while True:
+            buffer = conn.recv_bytes()
+            if not buffer:  # the loop is done
+                return
+            r = mpc.solve_packed(np.frombuffer(buffer, dtype=float))
+            alpha = r.alpha if r.alpha is not None else (math.nan, math.nan)
+            reply = [r.tau_exo_nm, r.tau_fes_nm, r.solve_time_s, r.success, r.cost_shift, *alpha]
+            conn.send_bytes(np.array(reply, dtype=float).tobytes())
 
 
 def _worker_gone(what: str) -> DeviceError:

@@ -12,7 +12,7 @@ from fesexo.hardware.exo_can import ExoDrive
 from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
 from fesexo.hardware.trace import WireTrace
-from fesexo.loop import freeze_interpreter
+from fesexo.loop import freeze_interpreter, one_maths_thread
 from fesexo.protocol import Protocol
 from fesexo.safety import Supervisor, supervise
 
@@ -32,6 +32,7 @@ def connected_rig(
     into ``trace`` (.blf or .asc) if given;
     everything is released on the way out, and whatever goes wrong the rig is made safe first."""
     with ExitStack() as stack:
+        stack.enter_context(one_maths_thread())  # no BLAS thread spinning beside the loop
         sim = None
         if protocol.rig.kind == "sim":
             sim = stack.enter_context(
