@@ -245,18 +245,19 @@ class Supervisor:
                 )
             # A joint at rest can repeat its reading exactly; a frozen one repeats it while it reports
             # motion or while the commanded torque moves away from the torque it reports.
-            same = (state.theta_rad, state.theta_dot_rad_s, state.tau_exo_nm) == (
-                last.theta_rad,
-                last.theta_dot_rad_s,
-                last.tau_exo_nm,
-            )
-            self._same_count = self._same_count + 1 if same else 0
-            inconsistent = (
-                abs(state.theta_dot_rad_s) >= STALE_VELOCITY_RAD_S
-                or abs(self._last_command_nm - state.tau_exo_nm) >= STALE_TORQUE_GAP_NM
-            )
-            if self._same_count > s.encoder_stale_periods and inconsistent:
-                raise self.trip("stale-encoder", f"joint state frozen for {self._same_count} periods")
+            if (
+                state.theta_rad == last.theta_rad
+                and state.theta_dot_rad_s == last.theta_dot_rad_s
+                and state.tau_exo_nm == last.tau_exo_nm
+            ):
+                self._same_count += 1
+                if self._same_count > s.encoder_stale_periods and (
+                    abs(state.theta_dot_rad_s) >= STALE_VELOCITY_RAD_S
+                    or abs(self._last_command_nm - state.tau_exo_nm) >= STALE_TORQUE_GAP_NM
+                ):
+                    raise self.trip("stale-encoder", f"joint state frozen for {self._same_count} periods")
+            else:
+                self._same_count = 0
         self._last_state, self._last_state_s, self._last_reply_s = state, now, reply_s
 
     def set_pulse_widths(self, pw_s: dict[str, float]) -> dict[str, float]:

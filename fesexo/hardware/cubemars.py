@@ -196,11 +196,12 @@ class MitCodec:
         fault = _FAULTS.get(code)
         if fault is None:
             raise ProtocolError(f"MIT reply has unknown error code {code}")
+        p, v, t = self.position, self.velocity, self.torque  # decode_field, inlined: a reply a period
         return MotorReply(
             raw[0],
-            self.position.decode((raw[1] << 8) | raw[2]),
-            self.velocity.decode((raw[3] << 4) | (raw[4] >> 4)),
-            self.torque.decode(((raw[4] & 0xF) << 8) | raw[5]),
+            ((raw[1] << 8) | raw[2]) * (p.hi - p.lo) / p.top + p.lo,
+            ((raw[3] << 4) | (raw[4] >> 4)) * (v.hi - v.lo) / v.top + v.lo,
+            (((raw[4] & 0xF) << 8) | raw[5]) * (t.hi - t.lo) / t.top + t.lo,
             raw[6] if n > 6 else 0,
             fault,
         )

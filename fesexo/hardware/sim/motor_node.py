@@ -275,7 +275,8 @@ class SimulatedMotorNode:
         if msg.arbitration_id != self.motor_id:
             return
         with self.lock:
-            self.catch_up()
+            if self.clock is not None:
+                self.catch_up()
             if self.serve_stimulator is not None:
                 self.serve_stimulator()  # what the host sent it before this command acts from now on
             if not (self._compiled and self.enabled and len(msg.data) == 8 and self._answered(msg.data)):
