@@ -24,9 +24,10 @@ def _pools() -> dict[str, int]:
 def test_a_connected_rig_keeps_the_maths_libraries_to_one_thread_and_gives_them_back(
     protocol: Protocol,
 ) -> None:
-    with threadpool_limits(limits=2):  # what a 2-core machine starts with (a 1-core one starts at 1)
+    with threadpool_limits(limits=2):  # what a 2-core machine starts with
         before = _pools()
-        assert before and all(n == 2 for n in before.values())
+        if not before or any(n != 2 for n in before.values()):
+            pytest.skip("this machine's maths libraries cannot run two threads: nothing to hold back")
         with connected_rig(protocol, "S01"):
             inside = _pools()
             assert all(n == 1 for n in inside.values()), inside
