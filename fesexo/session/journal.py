@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from fesexo.errors import SessionError
+from fesexo.session.store import fsync_folder
 
 FLUSH_PERIOD_S = 0.25  # how often the journal's thread appends what the loop has recorded since
 FORMAT = "fesexo-trial-journal/1"
@@ -44,14 +45,6 @@ def journal_paths(session_path: Path) -> tuple[Path, Path]:
     """(header, samples) of the journal beside a session file."""
     p = Path(session_path)
     return p.with_name(f".{p.name}.trial.json"), p.with_name(f".{p.name}.trial.f64")
-
-
-def _fsync_folder(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 @dataclass(frozen=True)
@@ -116,7 +109,7 @@ class TrialJournal:
             self._file = open(self.samples_path, "wb")  # noqa: SIM115 (kept open by the thread)
             os.replace(tmp, self.header_path)
             self.begun = True
-            _fsync_folder(self.header_path.parent)
+            fsync_folder(self.header_path.parent)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             if self._file is not None and not self.begun:  # samples without a header: no trial
@@ -183,7 +176,7 @@ def discard_journal(session_path: Path) -> None:
     try:
         header.unlink(missing_ok=True)  # the header first: without it the samples are no trial
         samples.unlink(missing_ok=True)
-        _fsync_folder(header.parent)
+        fsync_folder(header.parent)
     except OSError as exc:
         raise SessionError(
             f"cannot remove the trial journal {header.name} (its trial is in the session file): {exc}",

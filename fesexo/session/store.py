@@ -945,11 +945,7 @@ class Session:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
             os.replace(tmp, self.path)
-            dir_fd = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)
-            finally:
-                os.close(dir_fd)
+            fsync_folder(self.path.parent)
         except OSError as exc:
             raise SessionError(
                 f"could not write {self.path}: {exc}",
@@ -958,6 +954,15 @@ class Session:
         finally:
             if tmp.exists():
                 tmp.unlink()
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename or an unlink in ``folder`` durable (its directory entry on disk)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _step(f: h5py.File, step: str) -> h5py.Group:

@@ -275,7 +275,7 @@ class SimulatedMotorNode:
         if msg.arbitration_id != self.motor_id:
             return
         with self.lock:
-            if self.clock is not None:
+            if self.clock is not None:  # (tested here too: in lockstep a frame comes every period)
                 self.catch_up()
             if self.serve_stimulator is not None:
                 self.serve_stimulator()  # what the host sent it before this command acts from now on
