@@ -31,6 +31,8 @@ def _drive(protocol: Protocol, compiled: bool) -> list[tuple[object, ...]]:
             for k in range(1500):
                 if k % 100 == 0:
                     supervisor.set_pulse_widths({"biceps": float(rng.uniform(20e-6, 300e-6)), "triceps": 0.0})
+                if k % 100 == 50:  # a single pulse: the drive's frame ends it after its pulse period
+                    supervisor.single_pulse("triceps", float(rng.uniform(20e-6, 300e-6)))
                 if k == 400:
                     rig.motor.faults.freeze = True
                 if k == 450:
@@ -51,7 +53,8 @@ def _drive(protocol: Protocol, compiled: bool) -> list[tuple[object, ...]]:
                 else:
                     exo.command_torque(float(rng.uniform(-3.0, 3.0)) + math.sin(k / 30.0))
                 body = rig.body
-                state = (body.theta_rad, body.link_theta_rad, body.time_s, body.fes_torque_nm())
+                state = (body.theta_rad, body.link_theta_rad, body.time_s, body.fes_torque_nm(),
+                         rig.outputs.muscle_outputs(body.time_s))  # fmt: skip
                 seen.append((exo.last_reply, exo.last_reply_s, rig.motor.setpoint, *state))
         finally:
             devices.close()

@@ -25,7 +25,7 @@ from fesexo.hardware.connect import open_devices
 from fesexo.hardware.cubemars import MotorFault
 from fesexo.hardware.interfaces import Devices
 from fesexo.hardware.sim.rig import SimulatedRig
-from fesexo.hardware.sim.stimulator import SerialDevice, StimulationOutputs
+from fesexo.hardware.sim.stimulator import WATCHDOG_S, SerialDevice, StimulationOutputs
 from fesexo.hardware.stimulator import RehaStim2
 from fesexo.protocol import Protocol
 from fesexo.safety import Interrupted, Supervisor, supervise
@@ -247,6 +247,23 @@ def test_stimulator_watchdog_stops_stimulation_without_keep_alive(bench: Bench) 
     bench.rig.stimulator.poll()
     assert bench.rig.stimulator.watchdog_expired == 1
     assert not bench.rig.outputs.delivering()
+
+
+def test_the_watchdog_stops_stimulation_at_the_frame_it_expires_in_lockstep(bench: Bench) -> None:
+    """A lockstep rig's frames skip the stimulator's housekeeping while it has nothing to do: the
+    watchdog must still stop the pulses in the first period after it expires, with no poll from
+    outside."""
+    _hold(bench, 100, pw_bi=30e-6)
+    rig = bench.rig
+    last_valid_s = rig.stimulator.last_valid_s
+    st = bench.devices.exo.last
+    assert st is not None and rig.outputs.delivering()
+    while rig.outputs.delivering():
+        assert rig.now() - last_valid_s <= WATCHDOG_S + rig.body.dt_s, "the watchdog expired late"
+        st = bench.supervisor.command_torque(max(-8.0, min(8.0, 30.0 * (-0.6 - st.theta_rad))))
+    # the frame that stopped it came in the period after the watchdog's time ran out
+    assert WATCHDOG_S < rig.now() - last_valid_s <= WATCHDOG_S + 2 * rig.body.dt_s
+    assert rig.stimulator.watchdog_expired == 1
 
 
 def test_keep_alive_holds_the_stimulator_watchdog_off(bench: Bench) -> None:

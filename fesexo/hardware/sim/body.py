@@ -297,6 +297,7 @@ class Body:
         theta = subject.theta_rest_rad if theta0_rad is None else theta0_rad  # the forearm
         s[ph.THETA] = s[ph.LINK] = theta
         self.time_s = 0.0
+        self._seen_now: ph.Observed | None = None  # see _seen
         self._fill_window()
         self._recording: list[tuple[float, float]] | None = None  # (time, forearm angle) after each step
         self._recorded_state: list[np.ndarray] = []  # ... and the state at _recorded_at then
@@ -318,7 +319,16 @@ class Body:
 
     def _observe(self) -> None:
         """What the rest of the rig reads, after a change of the state made here (not a period)."""
-        self._seen = ph.observe(self._s, self._k, self._normals.left)
+        self._seen_now = ph.observe(self._s, self._k, self._normals.left)
+
+    @property
+    def _seen(self) -> ph.Observed:
+        """What physics.observe returns for the state now (worked out once after a compiled period,
+        whose caller most often reads none of it)."""
+        seen = self._seen_now
+        if seen is None:
+            seen = self._seen_now = ph.observe(self._s, self._k, self._normals.left)
+        return seen
 
     @property
     def theta_rad(self) -> float:
@@ -416,13 +426,14 @@ class Body:
             normals.ensure(draws)
         return self._s, self._k, normals.block, normals.left
 
-    def period_done(self, seen: ph.Observed, draws_left: int) -> None:
-        """A period has run (``seen``: what physics.period returned; the normal draws left now)."""
-        self._seen = seen
+    def period_done(self, seen: ph.Observed | None, draws_left: int) -> None:
+        """A period has run (``seen``: what physics.period returned, or None for ``observe`` to work
+        out when it is next read; the normal draws left now)."""
+        self._seen_now = seen
         self._normals.left = draws_left
         self.time_s += self.dt_s
         if self._recording is not None:  # its torque scales are worked out when it stops
-            self._recording.append((self.time_s, seen[1]))
+            self._recording.append((self.time_s, float(self._s[ph.THETA])))
             self._recorded_state.append(self._s[self._recorded_at])
 
     def _through_gear(self, tau_motor_nm: float) -> float:

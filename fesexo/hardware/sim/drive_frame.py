@@ -27,81 +27,91 @@ drive_velocity_of = jit(joint.drive_velocity_of)
 joint_torque_of = jit(joint.joint_torque_of)
 drive_torque_of = jit(joint.drive_torque_of)
 
-# the drive's constants: its mount, the origin it set, its torque limit
-RATIO, DIRECTION, REFERENCE, DRIVE_AT_REFERENCE, ZERO_OFFSET, TORQUE_LIMIT = range(6)
+# the frame's float constants: the five fields' (lo, hi), then the drive's mount, the origin it set and
+# its torque limit
+RANGES = 0
+RATIO, DIRECTION, REFERENCE, DRIVE_AT_REFERENCE, ZERO_OFFSET, TORQUE_LIMIT = range(10, 16)
+# ... and its integer ones: the five fields' top codes, the drive's id and the temperature it reports
+TOPS, MOTOR_ID, TEMPERATURE = 0, 5, 6
+# what it writes into the drive's registers: the set-point it decoded, the sensors' reading it sent
+P, V, KP, KD, TAU, THETA_READ, VELOCITY_READ, TAU_READ = range(8)
+REGISTERS = 8
+# the stimulator's levels it reads (StimulationOutputs.levels): per muscle its pulse width, current and
+# the time its output ends
+PW_BICEPS, CURRENT_BICEPS, UNTIL_BICEPS, PW_TRICEPS, CURRENT_TRICEPS, UNTIL_TRICEPS = range(6)
 NORMALS_PER_FRAME = ph.NORMALS_PER_PERIOD + ph.NORMALS_PER_READING
+SPECIAL = -1  # set_point's answer to a special frame, left unanswered
 
 SetPoint = tuple[float, float, float, float, float]
-Reading = tuple[float, float, float]
-Answer = tuple[bool, ph.Observed, int, SetPoint, Reading]
 
 
-def codec_constants(codec: MitCodec) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) of the five fields (p, v, K_p, K_d, τ) and their top codes, as the kernel takes them."""
+def frame_constants(
+    codec: MitCodec, mount: JointZero, zero_offset_rad: float, torque_limit_nm: float, motor_id: int,
+    temperature_c: int,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The float and integer constants ``set_point`` takes for this drive (see the indices above)."""
     fields = (codec.position, codec.velocity, codec.kp, codec.kd, codec.torque)
-    return (
-        np.array([x for f in fields for x in (f.lo, f.hi)], dtype=float),
-        np.array([f.top for f in fields], dtype=np.int64),
-    )
-
-
-def drive_constants(mount: JointZero, zero_offset_rad: float, torque_limit_nm: float) -> np.ndarray:
-    return np.array(
-        [
-            mount.transmission_ratio,
-            mount.direction,
-            mount.reference_rad,
-            mount.drive_rad_at_reference,
-            zero_offset_rad,
-            torque_limit_nm,
-        ]
-    )
+    floats = [x for f in fields for x in (f.lo, f.hi)] + [
+        mount.transmission_ratio,
+        mount.direction,
+        mount.reference_rad,
+        mount.drive_rad_at_reference,
+        zero_offset_rad,
+        torque_limit_nm,
+    ]
+    ints = [f.top for f in fields] + [motor_id, temperature_c]
+    return np.array(floats, dtype=float), np.array(ints, dtype=np.int64)
 
 
 @jit
 def set_point(
     data: bytearray,
     out: bytearray,
-    ranges: np.ndarray,
-    tops: np.ndarray,
-    drive: np.ndarray,
-    motor_id: int,
-    temperature_c: int,
-    pw_biceps_s: float,
-    pw_triceps_s: float,
-    current_biceps_a: float,
-    current_triceps_a: float,
+    floats: np.ndarray,
+    ints: np.ndarray,
+    levels: np.ndarray,
+    now_s: float,
     s: np.ndarray,
     k: np.ndarray,
     normals: np.ndarray,
     left: int,
-) -> Answer:
+    registers: np.ndarray,
+) -> int:
     """Answer the 8-byte frame ``data`` (a set-point, the drive enabled, its command fresh) into
-    ``out``: (whether it was a special frame instead, left unanswered; what the body's period
-    returned; the normal draws left; the set-point decoded; the sensors' reading)."""
+    ``out``, the stimulator's ``levels`` held over the period from ``now_s``: the normal draws left
+    after it, the set-point and the reading in ``registers``; SPECIAL, nothing touched, if it was a
+    special frame instead. (Few arguments and one number back: the call's dispatch and its return
+    cost more than its arithmetic.)"""
     special = data[7] >= 0xFC
     for i in range(7):
         special = special and data[i] == 0xFF
     if special:
-        return True, ph.observe(s, k, left), left, (0.0, 0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        return SPECIAL
     codes = command_codes(data)
-    position = decode_field(codes[0], ranges[0], ranges[1], tops[0])
-    velocity = decode_field(codes[1], ranges[2], ranges[3], tops[1])
-    kp = decode_field(codes[2], ranges[4], ranges[5], tops[2])
-    kd = decode_field(codes[3], ranges[6], ranges[7], tops[3])
-    torque = decode_field(codes[4], ranges[8], ranges[9], tops[4])
+    position = decode_field(codes[0], floats[0], floats[1], ints[0])
+    velocity = decode_field(codes[1], floats[2], floats[3], ints[1])
+    kp = decode_field(codes[2], floats[4], floats[5], ints[2])
+    kd = decode_field(codes[3], floats[6], floats[7], ints[3])
+    torque = decode_field(codes[4], floats[8], floats[9], ints[4])
     ratio, direction, reference, at_reference = (
-        drive[RATIO],
-        drive[DIRECTION],
-        drive[REFERENCE],
-        drive[DRIVE_AT_REFERENCE],
+        floats[RATIO],
+        floats[DIRECTION],
+        floats[REFERENCE],
+        floats[DRIVE_AT_REFERENCE],
     )
-    zero = drive[ZERO_OFFSET]
+    zero = floats[ZERO_OFFSET]
     before = ph.observe(s, k, left)
     theta = drive_rad_of(before[6], ratio, direction, reference, at_reference) - zero  # its own encoder
     tau = kp * (position - theta) + kd * (velocity - drive_velocity_of(before[8], ratio, direction)) + torque
-    limit = drive[TORQUE_LIMIT]  # the motor delivers no more
+    limit = floats[TORQUE_LIMIT]  # the motor delivers no more
     tau = min(max(tau, -limit), limit)
+    # each muscle's output, none once its single pulse has ended (StimulationOutputs.muscle_outputs)
+    pw_biceps_s, current_biceps_a = levels[PW_BICEPS], levels[CURRENT_BICEPS]
+    if levels[UNTIL_BICEPS] < now_s:
+        pw_biceps_s, current_biceps_a = 0.0, 0.0
+    pw_triceps_s, current_triceps_a = levels[PW_TRICEPS], levels[CURRENT_TRICEPS]
+    if levels[UNTIL_TRICEPS] < now_s:
+        pw_triceps_s, current_triceps_a = 0.0, 0.0
     seen = ph.period(
         s, k, joint_torque_of(tau, ratio, direction), pw_biceps_s, pw_triceps_s, current_biceps_a,
         current_triceps_a, normals, left,
@@ -109,13 +119,17 @@ def set_point(
     left, theta_read, velocity_read, tau_read = ph.sense(s, k, normals, seen[0])
     position_read = drive_rad_of(theta_read, ratio, direction, reference, at_reference) - zero
     reply = reply_bytes(
-        motor_id,
-        encode_field(position_read, ranges[0], ranges[1], tops[0]),
-        encode_field(drive_velocity_of(velocity_read, ratio, direction), ranges[2], ranges[3], tops[1]),
-        encode_field(drive_torque_of(tau_read, ratio, direction), ranges[8], ranges[9], tops[4]),
-        temperature_c,
+        ints[MOTOR_ID],
+        encode_field(position_read, floats[0], floats[1], ints[0]),
+        encode_field(drive_velocity_of(velocity_read, ratio, direction), floats[2], floats[3], ints[1]),
+        encode_field(drive_torque_of(tau_read, ratio, direction), floats[8], floats[9], ints[4]),
+        ints[TEMPERATURE],
         0,
     )
     for i in range(8):
         out[i] = reply[i]
-    return False, seen, left, (position, velocity, kp, kd, torque), (theta_read, velocity_read, tau_read)
+    registers[P], registers[V], registers[KP], registers[KD] = position, velocity, kp, kd
+    registers[TAU] = torque
+    registers[THETA_READ], registers[VELOCITY_READ] = theta_read, velocity_read
+    registers[TAU_READ] = tau_read
+    return left

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
+import numpy as np
 
 from fesexo.errors import ProtocolError
 from fesexo.hardware import cubemars
@@ -95,15 +96,16 @@ class SimulatedMotorNode:
         self.faults = MotorFaults()
         self.serve_stimulator: Callable[[], None] | None = None  # served at each frame (see the rig)
         self.enabled = False
-        self._set_point: MotorCommand | drive_frame.SetPoint = MotorCommand()  # see setpoint
+        # the drive's registers, as the compiled frame (drive_frame) writes them: the set-point it acts
+        # on, and the last reading it sent
+        self._registers = np.zeros(drive_frame.REGISTERS)
+        self._has_sent = False  # a reading is in the registers
         # the compiled answer to a set-point in lockstep (drive_frame), and what it needs
-        self._ranges, self._tops = drive_frame.codec_constants(self.codec)
         self._reply_data = bytearray(8)
         self._compiled = self.lockstep and 0 <= motor_id <= 0xFF
         self.zero_offset_rad = 0.0
         self.last_command_s = 0.0
         self.frames_rejected = 0
-        self._frozen: tuple[float, float, float] | None = None  # the last reading sent
         self.held_at_rad: float | None = None  # while released, the operator holds the arm here
         self._notifier: can.Notifier | None = None
         self.reply_budget_s = reply_budget_s if bus is not None else None
@@ -124,12 +126,25 @@ class SimulatedMotorNode:
     @property
     def setpoint(self) -> MotorCommand:
         """The set-point the drive acts on now."""
-        sp = self._set_point
-        return sp if isinstance(sp, MotorCommand) else MotorCommand(*sp)
+        return MotorCommand(*self._registers[drive_frame.P : drive_frame.TAU + 1].tolist())
 
     @setpoint.setter
     def setpoint(self, value: MotorCommand) -> None:
-        self._set_point = value
+        self._registers[drive_frame.P : drive_frame.TAU + 1] = (
+            value.position_rad, value.velocity_rad_s, value.kp, value.kd, value.torque_nm,
+        )  # fmt: skip
+
+    @property
+    def _frozen(self) -> SensorReading | None:
+        """The last reading the drive sent (a frozen encoder repeats it); None before its first."""
+        if not self._has_sent:
+            return None
+        return SensorReading(*self._registers[drive_frame.THETA_READ : drive_frame.TAU_READ + 1].tolist())
+
+    @_frozen.setter
+    def _frozen(self, reading: SensorReading) -> None:
+        self._registers[drive_frame.THETA_READ : drive_frame.TAU_READ + 1] = reading
+        self._has_sent = True
 
     @property
     def zero_offset_rad(self) -> float:
@@ -139,7 +154,9 @@ class SimulatedMotorNode:
     @zero_offset_rad.setter
     def zero_offset_rad(self, value: float) -> None:
         self._zero_offset_rad = value
-        self._drive_constants = drive_frame.drive_constants(self.mount, value, self.model.torque_limit_nm)
+        self._floats, self._ints = drive_frame.frame_constants(
+            self.codec, self.mount, value, self.model.torque_limit_nm, self.motor_id, TEMPERATURE_C
+        )
 
     def stop(self) -> None:
         if self._notifier is not None:
@@ -163,13 +180,11 @@ class SimulatedMotorNode:
         b = self.body
         if not self.enabled or b.time_s - self.last_command_s > self.model.command_timeout_s:
             return 0.0
-        sp, mount = self.setpoint, self.mount
+        position, velocity, kp, kd, torque = self._registers[drive_frame.P : drive_frame.TAU + 1].tolist()
+        mount = self.mount
         theta = mount.drive_rad(b.encoder_theta_rad) - self.zero_offset_rad  # its own encoder, estimate
-        tau = (
-            sp.kp * (sp.position_rad - theta)
-            + sp.kd * (sp.velocity_rad_s - mount.drive_velocity_rad_s(b.drive_velocity_rad_s()))
-            + sp.torque_nm
-        )
+        velocity_error = velocity - mount.drive_velocity_rad_s(b.drive_velocity_rad_s())
+        tau = kp * (position - theta) + kd * velocity_error + torque
         limit = self.model.torque_limit_nm  # the motor delivers no more
         return min(max(tau, -limit), limit)
 
@@ -197,20 +212,16 @@ class SimulatedMotorNode:
             return False
         b = self.body
         s, k, normals, left = b.period_inputs(drive_frame.NORMALS_PER_FRAME)
-        (pw_biceps_s, current_biceps_a), (pw_triceps_s, current_triceps_a) = self.outputs.muscle_outputs(
-            b.time_s
-        )
-        special, seen, left, set_point, reading = drive_frame.set_point(
-            data, self._reply_data, self._ranges, self._tops, self._drive_constants, self.motor_id,
-            TEMPERATURE_C, pw_biceps_s, pw_triceps_s, current_biceps_a, current_triceps_a, s, k, normals,
-            left,
+        now_s = b.time_s
+        left = drive_frame.set_point(
+            data, self._reply_data, self._floats, self._ints, self.outputs.levels_at(now_s), now_s, s, k,
+            normals, left, self._registers,
         )  # fmt: skip
-        if special:
+        if left == drive_frame.SPECIAL:
             return False
-        self._set_point = set_point
-        self.last_command_s = b.time_s
-        b.period_done(seen, left)
-        self._frozen = reading
+        self.last_command_s = now_s
+        self._has_sent = True
+        b.period_done(None, left)
         self._send_reply(HOST_ID, self._reply_data)
         return True
 

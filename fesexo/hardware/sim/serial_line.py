@@ -88,6 +88,10 @@ class PtyLine:
             data += chunk
         return data
 
+    def readable(self) -> bool:
+        """A read now would return bytes (waiting, as it would, for those in flight)."""
+        return bool(self._readable.poll(0))
+
     def arrived(self) -> bool:
         """Bytes have reached the device already (a read now would not wait for any in flight)."""
         fcntl.ioctl(self.master_fd, termios.FIONREAD, self._arrived)
@@ -140,6 +144,9 @@ class InProcessLine:
             data = bytes(self.to_device)
             self.to_device.clear()
         return data
+
+    def readable(self) -> bool:
+        return bool(self.to_device)
 
     def arrived(self) -> bool:
         return bool(self.to_device)

@@ -19,6 +19,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from fesexo.devices import STIMULATOR_MODELS
 from fesexo.errors import ProtocolError
 from fesexo.hardware import sciencemode2 as sm
@@ -34,6 +36,8 @@ HOST_GONE_S = 2.0
 SERVE_PERIOD_S = 0.005  # the device thread's housekeeping period
 LOCKSTEP_IDLE_S = 0.1  # ... and its idle period while a lockstep rig's frames serve the device
 REHASTIM2 = STIMULATOR_MODELS["rehastim2"]
+QUIET_MARGIN_S = 1e-3  # see SimulatedRehaStim2.quiet_until_s
+NO_LEVELS = (0.0, 0.0, -1.0, 0.0, 0.0, -1.0)  # StimulationOutputs.levels with nothing set
 
 
 class StimulationOutputs:
@@ -49,6 +53,9 @@ class StimulationOutputs:
         self._pending: deque[tuple[float, Callable[[float], None]]] = deque()  # (execute at, change)
         # executed settings waiting for the pulse they take effect at: (pulse time, channel, pw, current)
         self._at_pulse: list[tuple[float, int, float, float]] = []
+        # the biceps' and triceps' settings as the simulated drive's compiled frame reads them
+        # (fesexo.hardware.sim.drive_frame: pulse width, current, the time it ends; none: ended)
+        self.levels = np.array(NO_LEVELS)
 
     def later(self, at_s: float, change: Callable[[float], None]) -> None:
         """Execute ``change(at_s)`` once the clock reaches ``at_s`` (commands execute in order)."""
@@ -84,12 +91,17 @@ class StimulationOutputs:
 
     def set(self, channel: int, pw_s: float, current_a: float, until_s: float = float("inf")) -> None:
         self._pw_s[channel], self._current_a[channel], self._until_s[channel] = pw_s, current_a, until_s
+        if channel == self._biceps:
+            self.levels[0:3] = pw_s, current_a, until_s
+        elif channel == self._triceps:
+            self.levels[3:6] = pw_s, current_a, until_s
 
     def stop_all(self) -> None:
         self._at_pulse.clear()  # stopping: what waited for a pulse never gets one
         self._pw_s.clear()
         self._current_a.clear()
         self._until_s.clear()
+        self.levels[:] = NO_LEVELS
 
     def halt(self) -> None:
         """The device stops by itself (a fault, its watchdog): at once, and what it had received but not
@@ -102,6 +114,13 @@ class StimulationOutputs:
 
     def delivering(self) -> bool:
         return any(pw > 0 for pw in self._pw_s.values())
+
+    def levels_at(self, now_s: float) -> np.ndarray:
+        """``levels`` once the commands due by this time have executed (the compiled frame's
+        muscle_outputs: it applies the single pulses' end itself)."""
+        if self._pending or self._at_pulse:
+            self.execute_due(now_s)
+        return self.levels
 
     def muscle_outputs(self, now_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
         """((pw_s, current_a) of the biceps, (pw_s, current_a) of the triceps) at this time."""
@@ -148,6 +167,7 @@ class SerialDevice:
         self.frames_overrun = 0
         self.received: list[object] | None = None  # a wire tap: set to a list to keep every host message
         self._stepped_at = -1e9  # wall time of the rig's last serve_step
+        self._quiet_until_s = -math.inf  # see quiet_until_s
         self.lockstep = False  # set by a lockstep rig
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name=f"sim-{self.name}", daemon=True)
@@ -172,6 +192,12 @@ class SerialDevice:
     def poll(self) -> None:
         """Housekeeping on the device clock (called often, under the lock)."""
 
+    def quiet_until_s(self) -> float:
+        """The device clock's time up to which ``poll`` has nothing to do while the host sends nothing,
+        from the device's state now (a lockstep rig's frames skip it until then; −inf: poll at every
+        frame). A device whose poll does something must say when it can next."""
+        return -math.inf
+
     def on_bytes(self, data: bytes) -> None:
         """Bytes from the host (called under the lock)."""
         raise NotImplementedError
@@ -188,16 +214,23 @@ class SerialDevice:
         data = self.line.read()
         if data:
             self.on_bytes(data)
+        self._quiet_until_s = self.quiet_until_s()
         return not self.line.closed
 
     def serve_step(self) -> None:
         """The rig's call at each motor frame (caller holds the lock): serve, and note the time.
 
-        On the wall clock only what has already reached the device is read: a read when nothing
-        has would wait for the kernel to pass on bytes still in flight, inside the host's 1 kHz
-        period (misses gathered at FES updates); they are served at a later frame instead."""
+        In lockstep a frame with nothing to read and nothing for ``poll`` to do (quiet_until_s) is
+        skipped: most frames. On the wall clock only what has already reached the device is read:
+        a read when nothing has would wait for the kernel to pass on bytes still in flight, inside
+        the host's 1 kHz period (misses gathered at FES updates); they are served at a later frame
+        instead."""
         self._stepped_at = time.monotonic()
-        if not self.lockstep and not self.line.arrived():
+        if self.lockstep:
+            if self.line.readable() or self.clock() > self._quiet_until_s:
+                self.serve()
+            return
+        if not self.line.arrived():
             self.poll()
             return
         self.serve()
@@ -258,6 +291,13 @@ class SimulatedRehaStim2(SerialDevice):
     def host_kept_alive(self) -> None:
         self.last_valid_s = self.clock()
         self._last_host_wall_s = time.monotonic()
+        self._quiet_until_s = self.quiet_until_s()
+
+    def quiet_until_s(self) -> float:
+        """Initialised, its only housekeeping in lockstep is the watchdog, which cannot expire before
+        WATCHDOG_S after the last valid frame (polled from QUIET_MARGIN_S before: the margin keeps
+        the skip exact despite rounding); not yet, Init repeats in wall time."""
+        return self.last_valid_s + WATCHDOG_S - QUIET_MARGIN_S if self.initialised else -math.inf
 
     def connected(self) -> bool:
         return self.initialised  # until then, Init goes out every 500 ms of wall time
@@ -431,6 +471,10 @@ class SimulatedUECU(SerialDevice):
         self.events: dict[int, list[int]] = {}  # id -> [schedule, channel, pw µs, amp mA]
         self._pulse_started: dict[int, float] = {}
         self.running = False
+
+    def quiet_until_s(self) -> float:
+        """It keeps no time of its own: it only answers the host."""
+        return math.inf
 
     def _reply(self, kind: uecu.MessageType, *data: int) -> None:
         if not self.faults.silent:
