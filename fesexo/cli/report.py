@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from itertools import combinations
 from pathlib import Path
 from typing import Annotated
@@ -15,9 +14,10 @@ from rich.table import Table
 from fesexo.analysis import stats
 from fesexo.analysis.figures import report_figures
 from fesexo.analysis.report import Report, build_report, to_json
+from fesexo.cli.report_folder import FIGURES_MANIFEST, report_folder, sources_of
 from fesexo.cli.ui import console, err_console, guarded
-from fesexo.errors import ConfigError, SessionError
-from fesexo.session.store import sessions_folder, writable_folder
+from fesexo.errors import SessionError
+from fesexo.session.store import sessions_folder
 
 TITLES = {
     "mean_sq_tau_exo_nm2": "Mean squared exo torque (N²·m²)",
@@ -165,42 +165,6 @@ def session_files(files: list[Path] | None, sessions: Path) -> list[Path]:
     return found
 
 
-FIGURES_MANIFEST = "report-sources.json"  # which sessions folder(s) a figures folder belongs to
-
-
-def _sources(sources: Path | list[Path]) -> list[str]:
-    folders = [sources] if isinstance(sources, Path) else [p.parent for p in sources]
-    return sorted({str(Path(f).resolve()) for f in folders})
-
-
-def report_folder(sources: Path | list[Path], out: Path | None) -> Path:
-    """Where a report's figures go: ``--out``, or a ``report`` folder beside the sessions it reports.
-    Checked before any work: a folder (or creatable), writable, and not holding the figures of the
-    sessions of another study (those are never overwritten silently)."""
-    folders = _sources(sources)
-    folder = Path(out) if out is not None else Path(os.path.commonpath(folders)) / "report"
-    if folder.exists() and not folder.is_dir():
-        raise ConfigError(f"--out {folder} is a file, not a folder", hint="give a folder for the figures")
-    writable_folder(folder, "figures", "--out")
-    manifest = folder / FIGURES_MANIFEST
-    if manifest.is_file():
-        try:
-            owners = list(json.loads(manifest.read_text(encoding="utf-8"))["sessions_folders"])
-        except (ValueError, KeyError, TypeError):
-            owners = []
-        if owners != folders:
-            raise ConfigError(
-                f"{folder} holds the figures of the sessions in {', '.join(owners) or 'another study'}",
-                hint="give another --out (or remove those figures first)",
-            )
-    elif folder.is_dir() and any(folder.glob("*.png")):
-        raise ConfigError(
-            f"{folder} already holds figures that are not this report's",
-            hint="give another --out (or remove those figures first)",
-        )
-    return folder
-
-
 def produce_report(paths: list[Path], out: Path, as_json: bool) -> int:
     """Read, print (or emit JSON) and draw the report into ``out`` (see ``report_folder``); the exit code
     (2 when a file was skipped)."""
@@ -214,7 +178,7 @@ def produce_report(paths: list[Path], out: Path, as_json: bool) -> int:
     for path, why in report.skipped:
         err_console.print(f"[bold red]error:[/] skipped {path}: {why}", highlight=False, soft_wrap=True)
     figures = report_figures(report, out)
-    manifest = {"sessions_folders": _sources(paths), "sessions": sorted(str(p.resolve()) for p in paths)}
+    manifest = {"sessions_folders": sources_of(paths), "sessions": sorted(str(p.resolve()) for p in paths)}
     (out / FIGURES_MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
     if as_json:
         typer.echo(json.dumps(to_json(report), indent=2, allow_nan=False))

@@ -8,7 +8,10 @@ trial is durable in the subject's session file, so rerunning the command resumes
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import os
+import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -16,7 +19,7 @@ from typing import Annotated
 import typer
 
 from fesexo.cli.cohort import SchedulerOption, run_with_progress
-from fesexo.cli.report import produce_report, report_folder
+from fesexo.cli.report_folder import report_folder
 from fesexo.cli.ui import console, err_console, guarded
 from fesexo.errors import ConfigError, SessionError
 from fesexo.protocol import Protocol, load_protocol
@@ -29,6 +32,20 @@ subject_ids = virtual_subject_ids  # (the name the study's tests and tools know)
 def seeded_protocol(protocol: Protocol, seed: int, folder: Path) -> Path:
     """A copy of the protocol whose cohort_seed is `seed`, written into folder (the study's record)."""
     return protocol.derive({"rig.cohort_seed": seed}).save(folder / f"{protocol.path.stem}-seed{seed}.toml")
+
+
+def _load_report_meanwhile() -> threading.Thread:
+    """The report's modules (matplotlib, statsmodels, pandas: ~1.4 s) loaded on a thread while the
+    subjects run, not before their workers start nor after they end. A failure is left to the
+    report's own import, which raises it."""
+
+    def load() -> None:
+        with contextlib.suppress(Exception):
+            importlib.import_module("fesexo.cli.report")
+
+    thread = threading.Thread(target=load, name="fesexo-report-import", daemon=True)
+    thread.start()
+    return thread
 
 
 def run_study(
@@ -58,6 +75,7 @@ def run_study(
         + f", sessions in {sessions}"
     )
     started = time.monotonic()
+    loading = _load_report_meanwhile()
     # absolute paths: a cluster's workers need not share this process's working directory
     source = str(Path(protocol_file if protocol_file is not None else protocol.path).resolve())
     tasks = [SubjectTask(s, s, source, str(sessions.resolve())) for s in ids]
@@ -69,6 +87,9 @@ def run_study(
     paths = [session_path(sessions, s) for s in ids if session_path(sessions, s).exists()]
     if not paths:
         raise SessionError("no subject finished", hint="see the errors above")
+    loading.join()
+    from fesexo.cli.report import produce_report  # (loaded by now; an import error is raised here)
+
     code = produce_report(paths, figures, as_json=False)
     return 2 if errors else code
 

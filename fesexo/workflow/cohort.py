@@ -26,9 +26,7 @@ from typing import Protocol as Interface
 from fesexo.errors import ConfigError, FesexoError, OperatorStop, SessionError
 from fesexo.protocol import Protocol, load_protocol
 from fesexo.session.store import STEPS, Session, session_path
-from fesexo.workflow.calibrate import calibrate
 from fesexo.workflow.operator import SampleView, Unattended
-from fesexo.workflow.trials import run_schedule
 
 RERUNS = 2  # a subject whose worker died is run again this many times, then reported failed
 POLL_S = 0.2  # how often the local executor looks at its workers' reports
@@ -136,6 +134,11 @@ def run_subject(task: SubjectTask, report: Report, stop_requested: StopRequested
     """Calibrate the task's virtual subject and run its schedule, resuming what its session file holds;
     '' when done, else the error's one line (with its fix). ``stop_requested`` is asked before each
     calibration step and each trial: once it says so, the task ends there ("stopped")."""
+    # imported by the process that runs the task: a study's parent only hands tasks out, and its
+    # workers start sooner when it does not first load the rig, the controllers and the fits (~0.7 s)
+    from fesexo.workflow.calibrate import calibrate
+    from fesexo.workflow.trials import run_schedule
+
     operator = _Reporting(task, report, stop_requested)
     operator.tell("starting")
     try:
