@@ -27,12 +27,11 @@ drive_velocity_of = jit(joint.drive_velocity_of)
 joint_torque_of = jit(joint.joint_torque_of)
 drive_torque_of = jit(joint.drive_torque_of)
 
-# the frame's float constants: the five fields' (lo, hi), then the drive's mount, the origin it set and
-# its torque limit
-RANGES = 0
+# the frame's float constants: the five fields' (lo, hi) from 0, then the drive's mount, the origin it
+# set and its torque limit
 RATIO, DIRECTION, REFERENCE, DRIVE_AT_REFERENCE, ZERO_OFFSET, TORQUE_LIMIT = range(10, 16)
-# ... and its integer ones: the five fields' top codes, the drive's id and the temperature it reports
-TOPS, MOTOR_ID, TEMPERATURE = 0, 5, 6
+# ... and its integer ones: the five fields' top codes from 0, the drive's id and the temperature it reports
+MOTOR_ID, TEMPERATURE = 5, 6
 # what it writes into the drive's registers: the set-point it decoded, the sensors' reading it sent
 P, V, KP, KD, TAU, THETA_READ, VELOCITY_READ, TAU_READ = range(8)
 REGISTERS = 8
@@ -41,8 +40,6 @@ REGISTERS = 8
 PW_BICEPS, CURRENT_BICEPS, UNTIL_BICEPS, PW_TRICEPS, CURRENT_TRICEPS, UNTIL_TRICEPS = range(6)
 NORMALS_PER_FRAME = ph.NORMALS_PER_PERIOD + ph.NORMALS_PER_READING
 SPECIAL = -1  # set_point's answer to a special frame, left unanswered
-
-SetPoint = tuple[float, float, float, float, float]
 
 
 def frame_constants(
@@ -105,7 +102,7 @@ def set_point(
     tau = kp * (position - theta) + kd * (velocity - drive_velocity_of(before[8], ratio, direction)) + torque
     limit = floats[TORQUE_LIMIT]  # the motor delivers no more
     tau = min(max(tau, -limit), limit)
-    # each muscle's output, none once its single pulse has ended (StimulationOutputs.muscle_outputs)
+    # each muscle's output, none once its single pulse has ended (as StimulationOutputs.muscle_outputs)
     pw_biceps_s, current_biceps_a = levels[PW_BICEPS], levels[CURRENT_BICEPS]
     if levels[UNTIL_BICEPS] < now_s:
         pw_biceps_s, current_biceps_a = 0.0, 0.0

@@ -47,14 +47,13 @@ class StimulationOutputs:
     def __init__(self, channel_of: dict[str, int]) -> None:
         self.channel_of = dict(channel_of)
         self._biceps, self._triceps = channel_of["biceps"], channel_of["triceps"]
-        self._pw_s: dict[int, float] = {}
-        self._current_a: dict[int, float] = {}
-        self._until_s: dict[int, float] = {}  # single pulses end at this time
+        self._pw_s: dict[int, float] = {}  # every channel's pulse width
         self._pending: deque[tuple[float, Callable[[float], None]]] = deque()  # (execute at, change)
         # executed settings waiting for the pulse they take effect at: (pulse time, channel, pw, current)
         self._at_pulse: list[tuple[float, int, float, float]] = []
-        # the biceps' and triceps' settings as the simulated drive's compiled frame reads them
-        # (fesexo.hardware.sim.drive_frame: pulse width, current, the time it ends; none: ended)
+        # what the biceps' and triceps' electrodes get, read by the body (muscle_outputs, and the
+        # simulated drive's compiled frame, fesexo.hardware.sim.drive_frame): per muscle its pulse
+        # width, its current and the time its single pulse ends (inf: a train)
         self.levels = np.array(NO_LEVELS)
 
     def later(self, at_s: float, change: Callable[[float], None]) -> None:
@@ -90,7 +89,7 @@ class StimulationOutputs:
         self.execute_due(math.inf)
 
     def set(self, channel: int, pw_s: float, current_a: float, until_s: float = float("inf")) -> None:
-        self._pw_s[channel], self._current_a[channel], self._until_s[channel] = pw_s, current_a, until_s
+        self._pw_s[channel] = pw_s
         if channel == self._biceps:
             self.levels[0:3] = pw_s, current_a, until_s
         elif channel == self._triceps:
@@ -99,8 +98,6 @@ class StimulationOutputs:
     def stop_all(self) -> None:
         self._at_pulse.clear()  # stopping: what waited for a pulse never gets one
         self._pw_s.clear()
-        self._current_a.clear()
-        self._until_s.clear()
         self.levels[:] = NO_LEVELS
 
     def halt(self) -> None:
@@ -116,22 +113,19 @@ class StimulationOutputs:
         return any(pw > 0 for pw in self._pw_s.values())
 
     def levels_at(self, now_s: float) -> np.ndarray:
-        """``levels`` once the commands due by this time have executed (the compiled frame's
-        muscle_outputs: it applies the single pulses' end itself)."""
+        """``levels`` once the commands due by this time have executed."""
         if self._pending or self._at_pulse:
             self.execute_due(now_s)
         return self.levels
 
     def muscle_outputs(self, now_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
-        """((pw_s, current_a) of the biceps, (pw_s, current_a) of the triceps) at this time."""
-        if self._pending or self._at_pulse:
-            self.execute_due(now_s)
-        return self._output(self._biceps, now_s), self._output(self._triceps, now_s)
-
-    def _output(self, channel: int, now_s: float) -> tuple[float, float]:
-        if self._until_s.get(channel, -1.0) < now_s:
-            return 0.0, 0.0
-        return self._pw_s.get(channel, 0.0), self._current_a.get(channel, 0.0)
+        """((pw_s, current_a) of the biceps, (pw_s, current_a) of the triceps) at this time: none once
+        a single pulse has ended (as the compiled frame reads ``levels``)."""
+        pw_bi, current_bi, until_bi, pw_tri, current_tri, until_tri = self.levels_at(now_s).tolist()
+        return (
+            (0.0, 0.0) if until_bi < now_s else (pw_bi, current_bi),
+            (0.0, 0.0) if until_tri < now_s else (pw_tri, current_tri),
+        )
 
 
 @dataclass
