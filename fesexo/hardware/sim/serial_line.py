@@ -148,8 +148,7 @@ class InProcessLine:
     def readable(self) -> bool:
         return bool(self.to_device)
 
-    def arrived(self) -> bool:
-        return bool(self.to_device)
+    arrived = readable  # inside a process a byte written has arrived: nothing is in flight
 
     def wait(self, timeout_s: float) -> None:
         with self.changed:
