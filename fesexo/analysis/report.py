@@ -10,7 +10,8 @@ MIN_SUBJECTS such subjects, and the report says why when they are missing.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+import threading
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,12 +55,44 @@ def _measure(s: SubjectResults, measure: str, condition: str) -> float:
     )
 
 
-def build_report(paths: Iterable[Path]) -> Report:
+class SubjectReader:
+    """``read_subject`` that keeps what it read: a file is read again only once it has changed (another
+    inode, size or modification time). A study reads each subject's session as the subject finishes,
+    while the others run, and its report then reads only what is new. Safe to share between threads."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._kept: dict[Path, tuple[tuple[int, int, int], SubjectResults]] = {}
+
+    def __call__(self, path: Path) -> SubjectResults:
+        file = Path(path).resolve()
+        before = _identity(file)
+        with self._lock:
+            kept = self._kept.get(file)
+        if kept is not None and kept[0] == before:
+            return kept[1]
+        subject = read_subject(Path(path))
+        if before is not None and _identity(file) == before:  # not replaced while it was read
+            with self._lock:
+                self._kept[file] = (before, subject)
+        return subject
+
+
+def _identity(path: Path) -> tuple[int, int, int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None  # read_subject says what is wrong
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def build_report(paths: Iterable[Path], read: Callable[[Path], SubjectResults] = read_subject) -> Report:
+    """The report of these session files, each read with ``read``."""
     report = Report(subjects=[])
     seen: dict[str, Path] = {}
     for path in paths:
         try:
-            subject = read_subject(Path(path))
+            subject = read(Path(path))
         except SessionError as exc:
             report.skipped.append((str(path), exc.message))
             continue

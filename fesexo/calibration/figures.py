@@ -12,9 +12,16 @@ from fesexo.calibration.gravity import GravityModel
 from fesexo.calibration.recruitment import SequenceAnalysis
 from fesexo.calibration.torque_map import TorqueMap
 
+# Fixed margins (figure fractions) that fit these plots' labels, ticks and titles at their sizes: a
+# layout engine would measure them all in a pass of its own before the drawing, a third of the time
+# the three figures take in a calibration.
+SINGLE = {"left": 0.12, "right": 0.97, "bottom": 0.12, "top": 0.92}
+SIDE_BY_SIDE = {"left": 0.06, "right": 0.985, "bottom": 0.12, "top": 0.92, "wspace": 0.18}
+
 
 def gravity_figure(path: Path, theta_rad: np.ndarray, tau_nm: np.ndarray, model: GravityModel) -> Path:
-    fig = Figure(figsize=(6, 4), layout="constrained")
+    fig = Figure(figsize=(6, 4))
+    fig.subplots_adjust(**SINGLE)
     ax = fig.subplots()
     grid = np.linspace(theta_rad.min() - 0.1, theta_rad.max() + 0.1, 200)
     ax.plot(np.degrees(theta_rad), tau_nm, "o", label="holds")
@@ -32,7 +39,8 @@ def gravity_figure(path: Path, theta_rad: np.ndarray, tau_nm: np.ndarray, model:
 
 
 def recruitment_figure(path: Path, analyses: dict[str, SequenceAnalysis]) -> Path:
-    fig = Figure(figsize=(5 * len(analyses), 4), layout="constrained")
+    fig = Figure(figsize=(5 * len(analyses), 4))
+    fig.subplots_adjust(**SIDE_BY_SIDE)
     axes = fig.subplots(1, len(analyses), squeeze=False)
     for ax, (muscle, a) in zip(axes[0], analyses.items(), strict=True):
         c = a.curve
@@ -52,7 +60,8 @@ def recruitment_figure(path: Path, analyses: dict[str, SequenceAnalysis]) -> Pat
 
 
 def torque_map_figure(path: Path, maps: dict[str, TorqueMap]) -> Path:
-    fig = Figure(figsize=(6, 4), layout="constrained")
+    fig = Figure(figsize=(6, 4))
+    fig.subplots_adjust(**SINGLE)
     ax = fig.subplots()
     grid = np.radians(np.linspace(-70, 25, 200))
     for muscle, m in maps.items():

@@ -3,7 +3,7 @@ with a progress row per subject, drawn from the tasks' own reports."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Annotated
 
 import typer
@@ -23,9 +23,15 @@ SchedulerOption = Annotated[
 ]
 
 
-def run_with_progress(executor: Executor, tasks: Sequence[SubjectTask], per_task: int) -> dict[str, str]:
+def run_with_progress(
+    executor: Executor,
+    tasks: Sequence[SubjectTask],
+    per_task: int,
+    finished: Callable[[SubjectTask], None] | None = None,
+) -> dict[str, str]:
     """Run the tasks; each task's row shows its units done (calibration steps and trials) and what it
-    does now. Returns each label's error ('' for done)."""
+    does now, and ``finished`` is told of each task that reports itself done. Returns each label's
+    error ('' for done)."""
     width = max([8, *(len(t.label) for t in tasks)])
     with Progress(
         TextColumn(f"{{task.description:<{width}}}"),
@@ -43,10 +49,13 @@ def run_with_progress(executor: Executor, tasks: Sequence[SubjectTask], per_task
             for t in tasks
         }
         done = dict(start)
+        by_label = {t.label: t for t in tasks}
 
         def report(r: TaskReport) -> None:
             if r.label not in rows:
                 return
+            if r.state == "done" and finished is not None:
+                finished(by_label[r.label])
             done[r.label] = r.done
             state = {"done": "[green]done[/]", "failed": "[red]failed[/]"}.get(r.state, r.state)
             progress.update(rows[r.label], completed=r.done, state=f"{state} ({r.worker})")

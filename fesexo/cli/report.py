@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from itertools import combinations
 from pathlib import Path
 from typing import Annotated
@@ -13,6 +14,7 @@ from rich.table import Table
 
 from fesexo.analysis import stats
 from fesexo.analysis.figures import report_figures
+from fesexo.analysis.metrics import SubjectResults, read_subject
 from fesexo.analysis.report import Report, build_report, to_json
 from fesexo.cli.report_folder import FIGURES_MANIFEST, report_folder, sources_of
 from fesexo.cli.ui import console, err_console, guarded
@@ -165,10 +167,12 @@ def session_files(files: list[Path] | None, sessions: Path) -> list[Path]:
     return found
 
 
-def produce_report(paths: list[Path], out: Path, as_json: bool) -> int:
-    """Read, print (or emit JSON) and draw the report into ``out`` (see ``report_folder``); the exit code
-    (2 when a file was skipped)."""
-    report = build_report(paths)
+def produce_report(
+    paths: list[Path], out: Path, as_json: bool, read: Callable[[Path], SubjectResults] = read_subject
+) -> int:
+    """Read (with ``read``), print (or emit JSON) and draw the report into ``out`` (see ``report_folder``);
+    the exit code (2 when a file was skipped)."""
+    report = build_report(paths, read)
     if not report.subjects:  # one line naming what was wrong with each file
         reasons = "; ".join(f"{path}: {why}" for path, why in report.skipped)
         raise SessionError(

@@ -11,10 +11,11 @@ from __future__ import annotations
 import contextlib
 import importlib
 import os
+import queue
 import threading
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -26,6 +27,9 @@ from fesexo.protocol import Protocol, load_protocol
 from fesexo.session.store import session_path, sessions_folder
 from fesexo.workflow.cohort import SubjectTask, executor_for, units_total, virtual_subject_ids
 
+if TYPE_CHECKING:
+    from fesexo.analysis.report import SubjectReader
+
 subject_ids = virtual_subject_ids  # (the name the study's tests and tools know)
 
 
@@ -34,18 +38,37 @@ def seeded_protocol(protocol: Protocol, seed: int, folder: Path) -> Path:
     return protocol.derive({"rig.cohort_seed": seed}).save(folder / f"{protocol.path.stem}-seed{seed}.toml")
 
 
-def _load_report_meanwhile() -> threading.Thread:
-    """The report's modules (matplotlib, statsmodels, pandas: ~1.4 s) loaded on a thread while the
-    subjects run, not before their workers start nor after they end. A failure is left to the
-    report's own import, which raises it."""
+class _ReportMeanwhile:
+    """The report's work that need not wait for the last subject, on a thread while the subjects run,
+    neither before their workers start nor after they end: loading its modules (matplotlib, statsmodels,
+    pandas: ~1.4 s), then reading each subject's session as the subject finishes (~0.14 s each). A
+    failure here is left to the report itself, which reads that file again and says what is wrong."""
 
-    def load() -> None:
+    def __init__(self) -> None:
+        self._finished: queue.SimpleQueue[Path | None] = queue.SimpleQueue()
+        self._reader: SubjectReader | None = None
+        self._thread = threading.Thread(target=self._work, name="fesexo-report-meanwhile", daemon=True)
+        self._thread.start()
+
+    def finished(self, task: SubjectTask) -> None:
+        self._finished.put(task.path)
+
+    def _work(self) -> None:
         with contextlib.suppress(Exception):
             importlib.import_module("fesexo.cli.report")
+            from fesexo.analysis.report import SubjectReader
 
-    thread = threading.Thread(target=load, name="fesexo-report-import", daemon=True)
-    thread.start()
-    return thread
+            self._reader = SubjectReader()
+        while (path := self._finished.get()) is not None:
+            if self._reader is not None:
+                with contextlib.suppress(Exception):
+                    self._reader(path)
+
+    def reader(self) -> SubjectReader | None:
+        """Once the reads handed over are done: the reader that keeps them (None if it failed to load)."""
+        self._finished.put(None)
+        self._thread.join()
+        return self._reader
 
 
 def run_study(
@@ -75,11 +98,13 @@ def run_study(
         + f", sessions in {sessions}"
     )
     started = time.monotonic()
-    loading = _load_report_meanwhile()
+    meanwhile = _ReportMeanwhile()
     # absolute paths: a cluster's workers need not share this process's working directory
     source = str(Path(protocol_file if protocol_file is not None else protocol.path).resolve())
     tasks = [SubjectTask(s, s, source, str(sessions.resolve())) for s in ids]
-    results = run_with_progress(executor_for(scheduler, jobs), tasks, units_total(protocol))
+    results = run_with_progress(
+        executor_for(scheduler, jobs), tasks, units_total(protocol), finished=meanwhile.finished
+    )
     errors = {label: why for label, why in results.items() if why}
     console.print(f"study finished in {time.monotonic() - started:.0f} s")
     for s, why in errors.items():
@@ -87,10 +112,12 @@ def run_study(
     paths = [session_path(sessions, s) for s in ids if session_path(sessions, s).exists()]
     if not paths:
         raise SessionError("no subject finished", hint="see the errors above")
-    loading.join()
-    from fesexo.cli.report import produce_report  # (loaded by now; an import error is raised here)
+    read = meanwhile.reader()
+    # (loaded by now; an import error is raised here)
+    from fesexo.analysis.report import SubjectReader
+    from fesexo.cli.report import produce_report
 
-    code = produce_report(paths, figures, as_json=False)
+    code = produce_report(paths, figures, as_json=False, read=read or SubjectReader())
     return 2 if errors else code
 
 

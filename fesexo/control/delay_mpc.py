@@ -28,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from fesexo.control.mpc import (
+    FUNCTION_OPTIONS,
     CostShift,
     MPCResult,
     VectorFunction,
@@ -100,7 +101,7 @@ class DelayAwareMPC:
         solver = solver_for(self.settings, qp)
         w = ca.SX.sym("w", self._nw)
         p, lbz, ubz, z0 = self._prepare(w)
-        prepare = ca.Function("delay_mpc_prepare", [w], [p, lbz, ubz, z0])
+        prepare = ca.Function("delay_mpc_prepare", [w], [p, lbz, ubz, z0], FUNCTION_OPTIONS)
         w_mx = ca.MX.sym("w", self._nw)
         p_mx, lbz_mx, ubz_mx, z0_mx = prepare(w_mx)
         z = solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx)["x"]
@@ -110,7 +111,7 @@ class DelayAwareMPC:
         violation = ca.fmax(ca.mmax(lbz_mx - z), ca.mmax(z - ubz_mx))
         first = ca.vertcat(z[0], z[n], z[n + self._nalpha[0]])
         outputs = ca.vertcat(first, *blocks, predicted(z, p_mx), z[0:n], violation)
-        return VectorFunction(ca.Function("delay_mpc_step", [w_mx], [outputs]))
+        return VectorFunction(ca.Function("delay_mpc_step", [w_mx], [outputs], FUNCTION_OPTIONS))
 
     def _qp(self) -> tuple[dict[str, Any], ca.Function]:
         """The condensed QP, and the FES torque it predicts at each step as a function of (z, p)."""

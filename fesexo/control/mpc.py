@@ -34,6 +34,10 @@ QP_SOLVERS: dict[str, dict[str, Any]] = {
 }
 # dense active-set solvers: given the condensed QP (inputs only, strictly convex, box bounds)
 CONDENSED_SOLVERS = frozenset({"daqp"})
+# the solve's CasADi functions evaluate each common subexpression once (CasADi's cse): the condensed QP's
+# 13 140 operations become 6 693, 20 µs less a solve, and the values are the same bit for bit (the same
+# operations, in the same order, on the same numbers)
+FUNCTION_OPTIONS: dict[str, Any] = {"cse": True}
 # a returned plan whose constraints are violated by more than this (rad, rad/s) counts as failed
 FEASIBILITY_TOL = 1e-4
 _NX, _NU = 3, 2
@@ -263,7 +267,7 @@ class LinearMPC:
         if off:  # multiple shooting, the dynamics as equality constraints
             qp, qp_constraints = self._qp(s, n)
             solver = solver_for(s, qp)
-            prepare = ca.Function("mpc_prepare", [w], [p, lbz, ubz, z0])
+            prepare = ca.Function("mpc_prepare", [w], [p, lbz, ubz, z0], FUNCTION_OPTIONS)
             p_mx, lbz_mx, ubz_mx, z0_mx = prepare(w_mx)
             zero_g = ca.DM.zeros(int(qp["g"].shape[0]))
             z = solver(x0=z0_mx, p=p_mx, lbx=lbz_mx, ubx=ubz_mx, lbg=zero_g, ubg=zero_g)["x"]
@@ -271,7 +275,7 @@ class LinearMPC:
         else:  # condensed: the dense QP's H and g from the prediction's structure, then the conic
             h, g = condensed_qp(s, n, p)
             solver = solver_for(s, {"h": h.sparsity()})
-            prepare = ca.Function("mpc_prepare", [w], [h, g, lbz, ubz, z0])
+            prepare = ca.Function("mpc_prepare", [w], [h, g, lbz, ubz, z0], FUNCTION_OPTIONS)
             h_mx, g_mx, lbz_mx, ubz_mx, z0_mx = prepare(w_mx)
             z = solver(h=h_mx, g=g_mx, x0=z0_mx, lbx=lbz_mx, ubx=ubz_mx)["x"]
             states = []
@@ -280,7 +284,9 @@ class LinearMPC:
             violation = ca.fmax(violation, ca.norm_inf(qp_constraints(z, p_mx)))
         shifted = ca.vertcat(*states, z[off + nu :], z[self._nz - nu :])
         return VectorFunction(
-            ca.Function("mpc_step", [w_mx], [ca.vertcat(z[off : off + nu], shifted, violation)])
+            ca.Function(
+                "mpc_step", [w_mx], [ca.vertcat(z[off : off + nu], shifted, violation)], FUNCTION_OPTIONS
+            )
         )
 
     def _qp(self, s: MPCSettings, n: int) -> tuple[dict[str, Any], ca.Function]:

@@ -71,7 +71,7 @@ def session_path(sessions_dir: Path, subject_id: str) -> Path:
 
 COMPRESS_FROM = 1024  # numeric datasets this long or longer are stored chunked and compressed
 CHUNK_SAMPLES = 65_536  # a trial's series is one chunk (a 13 s trial: 13 001 samples): fewest headers
-GZIP_LEVEL = 6  # of 9 (9 saves about 1 % more on a trial, at a slower write)
+GZIP_LEVEL = 3  # of 9: 6 saves 3.5 % more of a session at 1.7× the compression time (9: 1 % more again)
 
 
 def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> h5py.Dataset:

@@ -29,7 +29,7 @@ from fesexo.session.store import STEPS, Session, session_path
 from fesexo.workflow.operator import SampleView, Unattended
 
 RERUNS = 2  # a subject whose worker died is run again this many times, then reported failed
-POLL_S = 0.2  # how often the local executor looks at its workers' reports
+POLL_S = 0.2  # how often an executor looks at its workers when no report comes
 TERMINATE_GRACE_S = 5.0  # Ctrl-C / SIGTERM: how long a worker may take to reach its safe state
 PROGRESS_TOPIC = "fesexo-progress"  # the Dask event topic the tasks report on
 
@@ -224,7 +224,6 @@ class LocalExecutor:
         try:
             workers = [start() for _ in range(min(self.jobs, len(todo)))]
             while len(results) < len(tasks):
-                _drain_local(outbox, report, results, workers)
                 for i, w in enumerate(workers):
                     if not w.process.is_alive():
                         if w.task is not None:  # it died with a subject in its hands
@@ -238,7 +237,9 @@ class LocalExecutor:
                     if w.task is None and todo:
                         w.task = todo.pop(0)
                         w.inbox.put(w.task)
-                time.sleep(POLL_S)
+                # until something arrives (a finished task's worker gets its next one at once), or POLL_S
+                # to look at the workers again
+                _drain_local(outbox, report, results, workers, wait_s=POLL_S)
             for w in workers:
                 w.inbox.put(None)
             for w in workers:
@@ -256,12 +257,16 @@ class LocalExecutor:
         return results
 
 
-def _drain_local(outbox: Any, report: Report, results: dict[str, str], workers: list[_Worker]) -> None:
+def _drain_local(
+    outbox: Any, report: Report, results: dict[str, str], workers: list[_Worker], wait_s: float = 0.0
+) -> None:
+    """Hand on what the workers have sent, the first message waited for up to ``wait_s``."""
     while True:
         try:
-            kind, body = outbox.get_nowait()
+            kind, body = outbox.get(timeout=wait_s) if wait_s else outbox.get_nowait()
         except queue.Empty:
             return
+        wait_s = 0.0
         if kind == "report":
             report(body)
         else:

@@ -12,8 +12,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+import fesexo.analysis.report as report_module
+from fesexo.analysis.metrics import SubjectResults, read_subject
+from fesexo.analysis.report import build_report, to_json
 from fesexo.cli import app
-from tests.analysis.synthetic import synthetic_session
+from fesexo.session.store import Session
+from fesexo.workflow.trials import write_trial
+from tests.analysis.synthetic import synthetic_session, synthetic_trial
 
 CONDITIONS = ("pd", "pd-fes", "mpc", "mpc-fes")
 # (rms error in rad, exo torque in N·m): FES halves the exo torque, MPC tracks better
@@ -166,3 +171,34 @@ def test_no_session_files_is_one_clear_error(tmp_path: Path) -> None:
     assert result.exit_code == 2
     assert "no session files" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_a_kept_reading_is_used_until_its_session_changes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = synthetic_session(tmp_path, "S01", EFFECTS, seed=1)
+    reads: list[Path] = []
+
+    def counted(p: Path) -> SubjectResults:
+        reads.append(p)
+        return read_subject(p)
+
+    monkeypatch.setattr(report_module, "read_subject", counted)
+    reader = report_module.SubjectReader()
+    first = reader(path)
+    assert reader(tmp_path / "." / "S01.h5") is first and len(reads) == 1  # the same file, however named
+    # a trial more (a durable update replaces the file): read again, and it counts
+    store = Session.open(path)
+    rng = np.random.default_rng(7)
+    write_trial(store, 99, 8, synthetic_trial("pd", 0.01, 1.5, rng, fes=False), [])
+    again = reader(path)
+    assert len(reads) == 2 and again.count("pd") == first.count("pd") + 1
+    assert reader(path) is again and len(reads) == 2
+
+
+def test_a_report_read_through_kept_readings_equals_one_read_afresh(four_subjects: Path) -> None:
+    paths = sorted(four_subjects.glob("*.h5"))
+    reader = report_module.SubjectReader()
+    for p in paths[:2]:  # what a study reads while its last subjects run
+        reader(p)
+    assert to_json(build_report(paths, reader)) == to_json(build_report(paths))

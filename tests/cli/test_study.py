@@ -51,6 +51,11 @@ def test_a_three_subject_study_completes_from_an_empty_folder(protocol: Protocol
             assert sorted(h["calibration"]) == ["gravity", "recruitment", "torque_map", "zero"]
             statuses = [g.attrs["status"] for g in h["trials"].values()]
             assert statuses.count("complete") == 2 * len(CONDITIONS)
+    # the study read each session as its subject finished: its report is the one read afresh
+    again = fesexo_cli("report", "--sessions", str(sessions), "--out", str(tmp_path / "again"), timeout_s=300)
+    assert again.returncode == 0, again.stderr
+    tables = again.stdout[: again.stdout.index("figures:")]
+    assert tables in done.stdout
     report = fesexo_cli("report", "--sessions", str(sessions), "--out", str(out), "--json", timeout_s=300)
     assert report.returncode == 0, report.stderr
     doc = json.loads(report.stdout)
