@@ -4,6 +4,7 @@ arrives, not at the next look at the workers."""
 from __future__ import annotations
 
 import multiprocessing
+import queue
 import threading
 import time
 
@@ -27,12 +28,11 @@ def test_a_result_is_taken_the_moment_it_arrives_not_when_the_wait_ends() -> Non
 
 
 def test_what_has_arrived_is_all_handed_on_in_one_drain() -> None:
-    ctx = multiprocessing.get_context("spawn")
-    outbox = ctx.Queue()
+    # a queue with both messages in it already (a multiprocessing queue's feeder thread writes them later)
+    outbox: queue.Queue[tuple[str, object]] = queue.Queue()
     report = TaskReport("V01", 3, "trial 1/20 (pd)", "host:1")
     outbox.put(("report", report))
     outbox.put(("result", ("V02", "failed: why")))
-    time.sleep(POLL_S)  # the queue's feeder thread has written both
     reports: list[TaskReport] = []
     results: dict[str, str] = {}
     _drain_local(outbox, reports.append, results, [], wait_s=POLL_S)
